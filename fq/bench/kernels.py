@@ -195,6 +195,8 @@ def run_sweep(shapes, ms, log=print):
             if M >= 64 and cc == (9, 0):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)):
                     cfgs.append((3, wgm, wgn, bn))
+                for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
+                    cfgs.append((4, wgm, wgn, bn))
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 for kind, p0, p1, p2 in cfgs:

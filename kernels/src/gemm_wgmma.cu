@@ -3,19 +3,29 @@
 //
 // Orientation: tokens are wgmma's M side (64 per consumer warpgroup), weight rows its N side.
 // Activation codes [M, K] and int8 weights [N, K] are both K-major, so they are copied as they
-// are (cp.async, 16 B, into the 128-byte-swizzled layout the descriptors read). INT4 weights are
-// staged packed and unpacked once per stage by the consumers into a double-buffered int8 tile
-// (each code as 16 * code; the int32 sum is shifted right by 4 at the end, exactly).
+// are (TMA, into the 128-byte-swizzled layout the descriptors read). INT4 weights are staged
+// packed and unpacked once per stage into a ring of int8 tiles (each code as 16 * code; the
+// int32 sum is shifted right by 4 at the end, exactly).
 //
-// Warp specialization: one thread of warpgroup 0 issues the copies, two TMA bulk tensor copies
+// Warp specialization: thread 0 of warpgroup 0 issues the copies, two TMA bulk tensor copies
 // per stage (activation tile and weight tile, 128-byte swizzle done by the copy engine, rows past
-// M / N and channels past K zero-filled) completing on the stage's `full` mbarrier; warpgroups
-// 1..C only compute. The consumers never have copies of their own in flight, so the proxy fence
-// they need after writing unpacked INT4 weights (generic stores read by wgmma) is cheap.
-// Consumers release a stage on an `empty` mbarrier once the wgmmas that read it have retired
-// (wgmma.wait_group 1 after the next stage's wgmmas are issued).
+// M / N and channels past K zero-filled) completing on the stage's `full` mbarrier. For INT4
+// weights, warps 1..3 of warpgroup 0 (the unpackers) turn the packed stage into an int8 tile of
+// the unpacked ring, fence it for the async proxy and signal `ufull`; warpgroups 1..C only run
+// wgmma, so unpacking overlaps the tensor cores instead of stalling them.
+// A stage slot is released on its `empty` mbarrier once the consumers' wgmmas that read its
+// activation tile have retired (wgmma.wait_group 1 after the next stage's wgmmas are issued)
+// and, for INT4, once the unpackers have read its packed weights; an unpacked tile is released
+// on `uempty` by the consumers at the same point.
 //
 // CTA tile: 64 * WGM tokens x BN * WGN weight rows, consumer c = (c % WGM, c / WGM).
+//
+// Optional 2-CTA cluster along M (CM = 2): the two CTAs of a cluster compute neighbouring token
+// tiles against the same weight tile. Each loads its own activation tile and one half of the
+// weight tile, multicast into both CTAs' shared memory, so the weight bytes read from L2 per CTA
+// are halved (at M >= 256 the kernel is limited by L2 -> SM bandwidth, not by the tensor cores).
+// A stage slot is then written by both producers, so it is released on the `empty` barriers of
+// both CTAs (remote mbarrier arrive), and neither CTA exits before the other is done with it.
 #include <cuda.h>
 #include <cudaTypedefs.h>
 
@@ -47,6 +57,21 @@ FQ_DEV void mbar_init(uint32_t bar, int count) {
 FQ_DEV void mbar_arrive(uint32_t bar) {
   asm volatile("mbarrier.arrive.shared::cta.b64 _, [%0];\n" ::"r"(bar) : "memory");
 }
+FQ_DEV uint32_t cluster_rank() {
+  uint32_t r;
+  asm volatile("mov.u32 %0, %%cluster_ctarank;\n" : "=r"(r));
+  return r;
+}
+// Arrive on the barrier at the same shared-memory offset in CTA `rank` of the cluster.
+FQ_DEV void mbar_arrive_cluster(uint32_t bar, uint32_t rank) {
+  uint32_t remote;
+  asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(remote) : "r"(bar), "r"(rank));
+  asm volatile("mbarrier.arrive.release.cluster.shared::cluster.b64 _, [%0];\n" ::"r"(remote) : "memory");
+}
+FQ_DEV void cluster_sync() {
+  asm volatile("barrier.cluster.arrive.release.aligned;\nbarrier.cluster.wait.acquire.aligned;\n" ::: "memory");
+}
+FQ_DEV void fence_mbar_init() { asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory"); }
 FQ_DEV void mbar_arrive_expect_tx(uint32_t bar, uint32_t bytes) {
   asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar), "r"(bytes) : "memory");
 }
@@ -54,6 +79,15 @@ FQ_DEV void tma_load_2d(uint32_t dst, const CUtensorMap* map, int c0, int c1, ui
   asm volatile(
       "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1, {%2, %3}], [%4];\n" ::"r"(dst),
       "l"(reinterpret_cast<uint64_t>(map)), "r"(c0), "r"(c1), "r"(bar)
+      : "memory");
+}
+// The same box into the same shared-memory offset of every CTA in `mask`, each CTA's barrier
+// at `bar` receiving the bytes that land in it.
+FQ_DEV void tma_load_2d_mc(uint32_t dst, const CUtensorMap* map, int c0, int c1, uint32_t bar, uint16_t mask) {
+  asm volatile(
+      "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes.multicast::cluster"
+      " [%0], [%1, {%2, %3}], [%4], %5;\n" ::"r"(dst),
+      "l"(reinterpret_cast<uint64_t>(map)), "r"(c0), "r"(c1), "r"(bar), "h"(mask)
       : "memory");
 }
 FQ_DEV void tma_prefetch_desc(const CUtensorMap* map) {
@@ -90,8 +124,9 @@ FQ_DEV uint64_t desc_sw128(uint32_t saddr) {
 }
 FQ_DEV uint32_t swz(int r, int c) { return static_cast<uint32_t>(r * 128 + ((c ^ (r & 7)) << 4)); }
 
-template <int WBITS, int WGM, int WGN, int BN>
+template <int WBITS, int WGM, int WGN, int BN, int CM>
 struct WTr {
+  static_assert(CM == 1 || CM == 2, "cluster size along M");
   static constexpr int NC = WGM * WGN;                // consumer warpgroups
   static constexpr int NTH = 128 * (NC + 1);
   static constexpr int CTH = 128 * NC;                // consumer threads
@@ -99,25 +134,33 @@ struct WTr {
   static constexpr int BNT = BN * WGN;                // weight rows per CTA
   static constexpr int A_BYTES = BMT * 128;
   static constexpr int W_BYTES = (WBITS == 4) ? BNT * 64 : BNT * 128;
+  static constexpr int W_PART = W_BYTES / CM;         // weight bytes this CTA's producer loads
+  static constexpr int W_ROWS_PART = BNT / CM;
   static constexpr int STAGE = A_BYTES + W_BYTES;
   static constexpr int WUN_BYTES = (WBITS == 4) ? BNT * 128 : 0;
+  static constexpr int UST = (WBITS == 4) ? 2 : 0;    // unpacked int8 weight tiles in the ring
+  static constexpr int UNPACKERS = (WBITS == 4) ? 96 : 0;  // warps 1..3 of warpgroup 0
   static constexpr int BUDGET = 200 * 1024;
-  static constexpr int S0 = (BUDGET - 2 * WUN_BYTES) / STAGE;
+  static constexpr int S0 = (BUDGET - UST * WUN_BYTES) / STAGE;
   static constexpr int STAGES = S0 > 6 ? 6 : (S0 < 2 ? 2 : S0);
-  static constexpr int BAR_BYTES = 2 * STAGES * 8;
-  static constexpr int SMEM = STAGES * STAGE + 2 * WUN_BYTES + 1024 + BAR_BYTES;  // + alignment slack
+  // full[STAGES], empty[STAGES], ufull[UST], uempty[UST]
+  static constexpr int BAR_BYTES = (2 * STAGES + 2 * UST) * 8;
+  static constexpr int SMEM = STAGES * STAGE + UST * WUN_BYTES + 1024 + BAR_BYTES;  // + alignment slack
 };
 
-template <int WBITS, int WGM, int WGN, int BN>
+template <int WBITS, int WGM, int WGN, int BN, int CM>
 __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
     wgmma_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW) {
 #if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
-  using C = WTr<WBITS, WGM, WGN, BN>;
+  using C = WTr<WBITS, WGM, WGN, BN, CM>;
   constexpr int STAGES = C::STAGES;
   extern __shared__ uint8_t smem_raw[];
   const uint32_t base = (smem_u32(smem_raw) + 1023u) & ~1023u;
   const uint32_t wun_base = base + STAGES * C::STAGE;
-  const uint32_t bar_base = wun_base + 2 * C::WUN_BYTES;  // full[s] at +8s, empty[s] at +8(STAGES+s)
+  // full[s] at +8s, empty[s] at +8(STAGES+s), ufull[u] at +8(2 STAGES+u), uempty[u] after those
+  const uint32_t bar_base = wun_base + C::UST * C::WUN_BYTES;
+  const uint32_t ufull_base = bar_base + 8 * 2 * STAGES;
+  const uint32_t uempty_base = ufull_base + 8 * C::UST;
 
   const int tid = threadIdx.x;
   const int wg = tid >> 7;
@@ -128,11 +171,29 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
 
   if (tid == 0) {
     for (int s = 0; s < STAGES; ++s) {
-      mbar_init(bar_base + 8 * s, 1);                     // one arrive.expect_tx per fill
-      mbar_init(bar_base + 8 * (STAGES + s), 4 * C::NC);  // one arrival per consumer warp
+      mbar_init(bar_base + 8 * s, 1);  // one arrive.expect_tx per fill
+      // one arrival per consumer warp and per unpacker warp (INT4), from every CTA of the cluster
+      mbar_init(bar_base + 8 * (STAGES + s), (4 * C::NC + C::UNPACKERS / 32) * CM);
     }
+    for (int u = 0; u < C::UST; ++u) {
+      mbar_init(ufull_base + 8 * u, C::UNPACKERS);  // every unpacker thread, after its proxy fence
+      mbar_init(uempty_base + 8 * u, 4 * C::NC);    // one arrival per consumer warp
+    }
+    if constexpr (CM > 1) fence_mbar_init();
   }
-  __syncthreads();
+  const uint32_t crank = (CM > 1) ? cluster_rank() : 0u;
+  // Release a stage slot: on this CTA's barrier, and with a cluster on the peer's too (its
+  // producer multicasts into this CTA's slot).
+  auto release_slot = [&](uint32_t bar) {
+    if constexpr (CM > 1) {
+#pragma unroll
+      for (int r = 0; r < CM; ++r) mbar_arrive_cluster(bar, static_cast<uint32_t>(r));
+    } else {
+      mbar_arrive(bar);
+    }
+  };
+  if constexpr (CM > 1) cluster_sync();  // the peer's barriers are initialised before any multicast
+  else __syncthreads();
   pdl_trigger();
 
   if (wg == 0) {
@@ -143,9 +204,15 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       tma_prefetch_desc(&tmW);
       constexpr int WCH = (WBITS == 4) ? 64 : 128;  // weight bytes per row and chunk
       const int n_first = KC < STAGES ? KC : STAGES;
+      auto load_w = [&](int slot, int s) {
+        const uint32_t dst = base + slot * C::STAGE + C::A_BYTES + crank * C::W_PART;
+        const int row = n0 + static_cast<int>(crank) * C::W_ROWS_PART;
+        if constexpr (CM > 1) tma_load_2d_mc(dst, &tmW, s * WCH, row, bar_base + 8 * slot, (1u << CM) - 1);
+        else tma_load_2d(dst, &tmW, s * WCH, row, bar_base + 8 * slot);
+      };
       for (int s = 0; s < n_first; ++s) {  // weights do not depend on the previous kernel
-        mbar_arrive_expect_tx(bar_base + 8 * s, C::STAGE);
-        tma_load_2d(base + s * C::STAGE + C::A_BYTES, &tmW, s * WCH, n0, bar_base + 8 * s);
+        mbar_arrive_expect_tx(bar_base + 8 * s, C::STAGE);  // own activations + every weight part
+        load_w(s, s);
       }
       pdl_wait();
       for (int s = 0; s < n_first; ++s) tma_load_2d(base + s * C::STAGE, &tmA, s * 128, m0, bar_base + 8 * s);
@@ -153,31 +220,19 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         const int slot = s % STAGES;
         mbar_wait(bar_base + 8 * (STAGES + slot), static_cast<uint32_t>((s / STAGES - 1) & 1));
         mbar_arrive_expect_tx(bar_base + 8 * slot, C::STAGE);
-        tma_load_2d(base + slot * C::STAGE + C::A_BYTES, &tmW, s * WCH, n0, bar_base + 8 * slot);
+        load_w(slot, s);
         tma_load_2d(base + slot * C::STAGE, &tmA, s * 128, m0, bar_base + 8 * slot);
       }
-    }
-  } else {
-    // ------------------------------- consumers ---------------------------------------------------
-    if constexpr (C::NC == 2) setmaxnreg_inc<232>();
-    const int c = wg - 1;
-    const int cm = c % WGM, cn = c / WGM;
-    const int ct = tid - 128;  // 0 .. CTH-1
-    const int lane = tid & 31, warp_in_wg = (tid >> 5) & 3;
-    // Not initialised: the first wgmma runs with scale-d = 0 (d = A B). Any other write to the
-    // accumulators inside the async window would make ptxas serialize the wgmmas (C7515).
-    int acc[BN / 2];
-    for (int s = 0; s < KC; ++s) {
-      const int slot = s % STAGES;
-      mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
-      uint32_t wtile;
-      if constexpr (WBITS == 4) {
-        // every consumer has retired the wgmmas of stage s-2, which read Wun[s & 1]
-        named_bar_sync(1, C::CTH);
+    } else if constexpr (WBITS == 4) {
+      // ---------------------------- unpackers (warps 1..3) -------------------------------------
+      const int ut = tid - 32;  // 0 .. 95
+      for (int s = 0; s < KC; ++s) {
+        const int slot = s % STAGES, u = s % C::UST;
+        mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
+        if (s >= C::UST) mbar_wait(uempty_base + 8 * u, static_cast<uint32_t>((s / C::UST - 1) & 1));
         const uint32_t src0 = base + slot * C::STAGE + C::A_BYTES;
-        const uint32_t dst0 = wun_base + (s & 1) * C::WUN_BYTES;
-#pragma unroll 2
-        for (int i = ct; i < C::BNT * 4; i += C::CTH) {
+        const uint32_t dst0 = wun_base + u * C::WUN_BYTES;
+        for (int i = ut; i < C::BNT * 4; i += C::UNPACKERS) {
           const int r = i >> 2, q = i & 3;
           const uint4 v = lds128(src0 + r * 64 + q * 16);
           uint32_t o[8];
@@ -189,8 +244,28 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
           sts128(dst0 + swz(r, 2 * q + 1), o[4], o[5], o[6], o[7]);
         }
         fence_proxy_async();  // generic stores -> read by wgmma (async proxy)
-        named_bar_sync(1, C::CTH);
-        wtile = dst0 + cn * BN * 128;
+        mbar_arrive(ufull_base + 8 * u);
+        __syncwarp();  // every lane's packed loads have returned: the slot may refill
+        if ((tid & 31) == 0) release_slot(bar_base + 8 * (STAGES + slot));
+      }
+    }
+  } else {
+    // ------------------------------- consumers ---------------------------------------------------
+    if constexpr (C::NC == 2) setmaxnreg_inc<232>();
+    const int c = wg - 1;
+    const int cm = c % WGM, cn = c / WGM;
+    const int lane = tid & 31, warp_in_wg = (tid >> 5) & 3;
+    // Not initialised: the first wgmma runs with scale-d = 0 (d = A B). Any other write to the
+    // accumulators inside the async window would make ptxas serialize the wgmmas (C7515).
+    int acc[BN / 2];
+    for (int s = 0; s < KC; ++s) {
+      const int slot = s % STAGES;
+      mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
+      uint32_t wtile;
+      if constexpr (WBITS == 4) {
+        const int u = s % C::UST;
+        mbar_wait(ufull_base + 8 * u, static_cast<uint32_t>((s / C::UST) & 1));
+        wtile = wun_base + u * C::WUN_BYTES + cn * BN * 128;
       } else {
         wtile = base + slot * C::STAGE + C::A_BYTES + cn * BN * 128;
       }
@@ -202,7 +277,10 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         WgmmaS8<BN>::mma(acc, da + 2 * kk, db + 2 * kk, (s > 0 || kk > 0) ? 1 : 0);
       wgmma_commit();
       wgmma_wait<1>();  // the wgmmas of stage s-1 have retired: release its slot
-      if (s > 0 && lane == 0) mbar_arrive(bar_base + 8 * (STAGES + (s - 1) % STAGES));
+      if (s > 0 && lane == 0) {
+        release_slot(bar_base + 8 * (STAGES + (s - 1) % STAGES));
+        if constexpr (WBITS == 4) mbar_arrive(uempty_base + 8 * ((s - 1) % C::UST));
+      }
     }
     wgmma_wait<0>();
     fence_operand(acc);
@@ -241,6 +319,10 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       }
     }
   }
+  if constexpr (CM > 1) {
+    // Neither CTA leaves while the peer may still multicast into it or arrive on its barriers.
+    asm volatile("barrier.cluster.arrive.release;\nbarrier.cluster.wait.acquire;\n" ::: "memory");
+  }
 #else
   (void)g;
   (void)tmA;
@@ -277,31 +359,47 @@ bool make_map(CUtensorMap* map, const void* ptr, uint64_t row_bytes, uint64_t ro
             CU_TENSOR_MAP_L2_PROMOTION_L2_256B, CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE) == CUDA_SUCCESS;
 }
 
-template <int WBITS, int WGM, int WGN, int BN>
+template <int WBITS, int WGM, int WGN, int BN, int CM>
 cudaError_t launch_t(const GemmArgs& g, cudaStream_t stream, bool pdl) {
-  using C = WTr<WBITS, WGM, WGN, BN>;
-  auto kern = wgmma_kernel<WBITS, WGM, WGN, BN>;
+  using C = WTr<WBITS, WGM, WGN, BN, CM>;
+  auto kern = wgmma_kernel<WBITS, WGM, WGN, BN, CM>;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
   if (e != cudaSuccess) return e;
   CUtensorMap tmA, tmW;
   if (!make_map(&tmA, g.a, static_cast<uint64_t>(g.K), static_cast<uint64_t>(g.M), 128, C::BMT, true)) return cudaErrorInvalidValue;
   if (!make_map(&tmW, g.w, static_cast<uint64_t>(g.K) * WBITS / 8, static_cast<uint64_t>(g.N), WBITS == 4 ? 64 : 128,
-                C::BNT, WBITS == 8))
+                C::W_ROWS_PART, WBITS == 8))
     return cudaErrorInvalidValue;
-  cudaLaunchAttribute attr[1];
-  const cudaLaunchConfig_t cfg = launch_config(dim3((g.M + C::BMT - 1) / C::BMT, (g.N + C::BNT - 1) / C::BNT, 1),
-                                               dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
+  cudaLaunchAttribute attr[2];
+  const int mt = (g.M + C::BMT - 1) / C::BMT;
+  cudaLaunchConfig_t cfg = launch_config(dim3((mt + CM - 1) / CM * CM, (g.N + C::BNT - 1) / C::BNT, 1),
+                                         dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
+  if constexpr (CM > 1) {  // token tiles past M (grid rounded up to whole clusters) are zero-filled
+    attr[cfg.numAttrs].id = cudaLaunchAttributeClusterDimension;
+    attr[cfg.numAttrs].val.clusterDim.x = CM;
+    attr[cfg.numAttrs].val.clusterDim.y = 1;
+    attr[cfg.numAttrs].val.clusterDim.z = 1;
+    ++cfg.numAttrs;
+  }
   return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW);
 }
 
+// Instantiated tiles (wgm, wgn, bn): six without a cluster, the three largest also with CM = 2.
 template <int WBITS>
 cudaError_t launch_bits(const GemmArgs& g, WgmmaCfg c, cudaStream_t st, bool pdl) {
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256>(g, st, pdl);
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64>(g, st, pdl);
+  if (c.cm == 2) {
+    if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 2>(g, st, pdl);
+    if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 2>(g, st, pdl);
+    if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 2>(g, st, pdl);
+    return cudaErrorInvalidValue;
+  }
+  if (c.cm != 1) return cudaErrorInvalidValue;
+  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 1>(g, st, pdl);
+  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 1>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 1>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64, 1>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128, 1>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64, 1>(g, st, pdl);
   return cudaErrorInvalidValue;
 }
 
@@ -309,7 +407,7 @@ cudaError_t launch_bits(const GemmArgs& g, WgmmaCfg c, cudaStream_t st, bool pdl
 
 bool wgmma_compiled() {
   cudaFuncAttributes attr;
-  if (cudaFuncGetAttributes(&attr, wgmma_kernel<8, 1, 1, 64>) != cudaSuccess) {
+  if (cudaFuncGetAttributes(&attr, wgmma_kernel<8, 1, 1, 64, 1>) != cudaSuccess) {
     cudaGetLastError();
     return false;
   }

@@ -183,6 +183,21 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
         _check_linear(y, a, delta, w, s, b, torch.float32)
 
 
+@pytest.mark.parametrize("bits", [4, 8])
+@pytest.mark.parametrize("wgm,wgn,bn", [(2, 1, 256), (2, 1, 128), (1, 2, 128)])
+def test_wgmma_cluster_paths(rng, bits, wgm, wgn, bn):
+    """Kind 4: two CTAs of a cluster share (multicast) the weight tile; odd token-tile counts
+    leave the second CTA of the last cluster past M."""
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    bmt = 64 * wgm
+    for m, k, n in [(2 * bmt, 1024, bn * wgn), (bmt, 2048, 2 * bn * wgn), (3 * bmt - 5, 1056, 520),
+                    (1024, 4096, 3 * bn * wgn + 8), (65, 96, 30), (5 * bmt + 1, 6144, 256)]:
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+        y = _cfg(a, delta, wq, s, b, bits, 4, wgm, wgn, bn)
+        _check_linear(y, a, delta, w, s, b, torch.float32)
+
+
 def test_odd_k_padding_path(rng):
     for bits in (4, 8):
         a, delta, w, wq, s, b = _gemm_inputs(rng, 20, 100, 72, bits)  # K % 32 != 0 -> padded copy
