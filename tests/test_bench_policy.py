@@ -1,24 +1,192 @@
-"""The whole-policy latency harness runs end to end on CPU with tiny policies (no timing claims;
-compilation is skipped here: inductor's CPU build would dominate the test)."""
+"""The whole-policy latency harness on CPU with tiny policies (no timing claims): the compile
+targets, the per-arm build / first-call times, and the per-component profiling pass."""
 import json
 
 import pytest
+import torch
 
-pytestmark = pytest.mark.slow
+FQ_NAMES = ["void fqk::prologue_kernel<__nv_bfloat16, 4>(__nv_bfloat16 const*, float const*, signed char*, float*, int)",
+            "void fqk::skinny_kernel<(fqk::Mode)2, __nv_bfloat16>(fqk::GemmArgs, int, int*, int*)",
+            "void fqk::wgmma_kernel<4, 1, 2, 128>(fqk::GemmArgs, CUtensorMap, CUtensorMap)"]
+GEMM_NAMES = ["sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64_warpgroupsize1x1x1_execute_segment_k_off",
+              "void cutlass::Kernel2<cutlass_80_wmma_tensorop_bf16_s161616gemm_bf16_16x16_128x1_tn_align8>(Params)",
+              "void gemv2T_kernel_val<int, int, __nv_bfloat16, __nv_bfloat16, float, 128, 16, 4, 4, false>(...)"]
+ATTENTION_NAMES = ["void pytorch_flash::flash_fwd_kernel<Flash_fwd_kernel_traits<64, 128, 64, 4>>(Flash_fwd_params)",
+                   "fmha_cutlassF_bf16_aligned_64x64_rf_sm80(PyTorchMemEffAttention::AttentionKernel<bf16>::Params)",
+                   "void at::native::(anonymous namespace)::cunn_SoftMaxForward<4, float, float, float>(...)"]
+OTHER_NAMES = ["triton_poi_fused_add_mul_0", "Memcpy HtoD (Pageable -> Device)",
+               "void at::native::vectorized_elementwise_kernel<4, at::native::CUDAFunctor_add<float>>(...)"]
+
+
+def _tiny(policy):
+    from fq.adapters.registry import get_adapter
+    from fq.policies.build import build_groot_n17, build_pi05
+    adapter, _ = get_adapter(policy)
+    build = {"groot_n17": build_groot_n17, "pi05": build_pi05}[policy]
+    return adapter, build("tiny", seed=0, **(getattr(adapter, "latency_build", None) or {}))
+
+
+def _steps(model) -> int:
+    """Denoising steps per observation, from the model's own config."""
+    cfg = model.config
+    return int(cfg.num_inference_steps if hasattr(cfg, "num_inference_steps") else cfg.num_inference_timesteps)
+
+
+def _expected_calls(policy, steps) -> dict:
+    """Calls per observation of each compile target: the prefix once, the denoiser once per step."""
+    if policy == "pi05":
+        return {"model.embed_prefix": 1, "model.paligemma_with_expert.paligemma.model.language_model.forward": 1,
+                "model.denoise_step": steps}
+    return {"backbone.forward": 1, "action_head.vl_self_attention.forward": 1, "action_head.model.forward": steps}
+
+
+def test_kernel_categories():
+    from fq.bench.policy import kernel_category, summarize_kernels
+    for names, cat in ((FQ_NAMES, "fq_kernels"), (GEMM_NAMES, "float_gemm"), (ATTENTION_NAMES, "attention"),
+                       (OTHER_NAMES, "other")):
+        assert [kernel_category(n) for n in names] == [cat] * len(names), names
+    kernels = [(FQ_NAMES[0], 10.0), (FQ_NAMES[0], 10.0), (FQ_NAMES[1], 30.0), (GEMM_NAMES[0], 100.0),
+               (ATTENTION_NAMES[0], 40.0), (OTHER_NAMES[1], 6.0)]
+    s = summarize_kernels(kernels, calls=2)
+    assert s["ms"] == pytest.approx({"fq_kernels": 0.025, "float_gemm": 0.05, "attention": 0.02, "other": 0.003})
+    assert s["launches"] == {"fq_kernels": 1.5, "float_gemm": 0.5, "attention": 0.5, "other": 0.5}
+    assert s["prologue_launches"] == 1.0
+    assert s["total_ms"] == pytest.approx(0.098)
 
 
 @pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
+def test_compile_targets_exist_on_tiny(policy):
+    adapter, model = _tiny(policy)
+    from fq.bench.policy import target_name
+    names = [target_name(p, m) for p, m in adapter.compile_targets]
+    assert set(names) == set(_expected_calls(policy, 0))
+    for path, method in adapter.compile_targets:
+        assert callable(getattr(model.get_submodule(path), method))
+
+
+@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
+def test_timed_targets_count_calls_and_restore(policy):
+    """The shim sees every call of every target, and the originals come back: the class method
+    (nothing in the instance dict) or a pre-set instance attribute (a compiled wrapper)."""
+    from fq.bench.policy import profile_components, timed_targets
+    from fq.policies.build import make_noise, sample_actions
+    adapter, model = _tiny(policy)
+    obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
+    ref = sample_actions(model, obs, noise)
+    (p0, m0), *rest = adapter.compile_targets
+    mod0 = model.get_submodule(p0)
+    wrapper = getattr(mod0, m0)                     # stands in for a compiled callable
+    setattr(mod0, m0, wrapper)
+    res = profile_components(model, adapter.compile_targets, lambda: sample_actions(model, obs, noise), 2,
+                             torch.device("cpu"))
+    expected = _expected_calls(policy, _steps(model))
+    assert {k: v["calls_per_obs"] for k, v in res["components"].items()} == expected
+    assert all(v["ms_per_obs"] > 0 for v in res["components"].values())
+    assert res["components_rest_ms"] >= 0          # targets do not nest: their sum fits in the call
+    assert mod0.__dict__[m0] is wrapper
+    for p, m in rest:
+        assert m not in model.get_submodule(p).__dict__
+    with pytest.raises(RuntimeError, match="boom"):  # restored on error too
+        with timed_targets(model, adapter.compile_targets, torch.device("cpu")):
+            raise RuntimeError("boom")
+    assert mod0.__dict__[m0] is wrapper
+    assert all(m not in model.get_submodule(p).__dict__ for p, m in rest)
+    assert torch.equal(sample_actions(model, obs, noise), ref)
+
+
+def _compile_check(policy, backend):
+    from torch._dynamo.utils import counters
+
+    from fq.bench.policy import compile_model
+    from fq.policies.build import make_noise, sample_actions
+    adapter, model = _tiny(policy)
+    obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
+    ref = sample_actions(model, obs, noise)
+    torch._dynamo.reset()
+    counters.clear()
+    compile_model(model, adapter.compile_targets, "default", backend=backend)
+    for _ in range(2):
+        out = sample_actions(model, obs, noise)
+        torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
+    return adapter, dict(counters["stats"]), dict(counters["graph_break"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
+def test_compiled_targets_match_eager_dynamo(policy):
+    """Per-component compile (dynamo with the eager backend) gives the uncompiled actions; pi0.5's
+    three targets trace whole: one graph each, denoise_step's reused for all steps."""
+    adapter, stats, breaks = _compile_check(policy, "eager")
+    if policy == "pi05":
+        assert stats["unique_graphs"] == len(adapter.compile_targets)
+        assert not breaks
+
+
+@pytest.mark.slow
+def test_compiled_targets_match_eager_inductor_pi05():
+    """Inductor on CPU (about 30 s for the tiny pi0.5): same actions within float32 tolerance."""
+    adapter, stats, breaks = _compile_check("pi05", "inductor")
+    assert stats["unique_graphs"] == len(adapter.compile_targets)
+    assert not breaks
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
 def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
-    from fq.bench.policy import run
+    from fq.bench.policy import run, table
     res = run(policy, ["eager_bf16", "fq_w4a4"], size="tiny", device="cpu", warmup=1, iterations=3, calib_obs=1,
-              out_dir=tmp_path, compile_mode="none")
+              out_dir=tmp_path, compile_mode="none", profile_calls=2)
     arms = res["arms"]
     assert "error" not in arms["eager_bf16"], arms["eager_bf16"]
     assert "error" not in arms["fq_w4a4"], arms["fq_w4a4"]
+    _, model = _tiny(policy)
+    expected = _expected_calls(policy, _steps(model))
     for a in ("eager_bf16", "fq_w4a4"):
-        assert arms[a]["p10_ms"] <= arms[a]["median_ms"] <= arms[a]["p90_ms"]
+        r = arms[a]
+        assert r["p10_ms"] <= r["median_ms"] <= r["p90_ms"]
+        assert "components_error" not in r, r["components_error"]
+        assert {k: v["calls_per_obs"] for k, v in r["components"].items()} == expected
+        assert all(v["ms_per_obs"] > 0 for v in r["components"].values())
+        assert r["components_rest_ms"] >= 0 and r["components_calls"] == 2
+        assert r["first_call_s"] > 0 and r["build_s"] >= r["load_s"] > 0
+        assert "kernels" not in r                   # CUDA only
+    assert arms["fq_w4a4"]["build_s"] == pytest.approx(arms["fq_w4a4"]["load_s"] + arms["fq_w4a4"]["quantize_s"])
     assert arms["fq_w4a4"]["gate"]["pass"]  # on CPU both paths are the reference: identical
     assert arms["fq_w4a4"]["gate"]["max_abs"] == 0.0
     assert arms["fq_w4a4"]["storage"]["ratio_to_bf16"] < 0.35
     saved = json.loads(open(res["written"]).read())
     assert saved["policy"] == policy and saved["commit"] is not None
+    assert saved["arms"]["eager_bf16"]["components"] == arms["eager_bf16"]["components"]
+    text = table(res)
+    steps_cell = f"x{expected['model.denoise_step' if policy == 'pi05' else 'action_head.model.forward']:<5d}"
+    assert "components: ms per observation" in text and steps_cell in text
+
+
+@pytest.mark.slow
+def test_policy_bench_compiled_arm_records_first_call(tmp_path):
+    """A compiled arm (dynamo, eager backend): the first call carries the tracing, seconds against
+    milliseconds per timed call; the shims wrap the compiled targets and see every step."""
+    from fq.bench.policy import run
+    res = run("pi05", ["compiled_bf16"], size="tiny", device="cpu", warmup=2, iterations=3, out_dir=None,
+              compile_mode="default", compile_backend="eager", profile_calls=2)
+    r = res["arms"]["compiled_bf16"]
+    assert "error" not in r and "components_error" not in r, r
+    assert r["compile_mode"] == "default" and r["compile_backend"] == "eager"
+    assert r["first_call_s"] * 1e3 > 3 * r["median_ms"]
+    _, model = _tiny("pi05")
+    assert r["components"]["model.denoise_step"]["calls_per_obs"] == _steps(model)
+
+
+def test_profiling_failure_keeps_timing(monkeypatch):
+    import fq.bench.policy as bp
+
+    def broken(*a, **k):
+        raise RuntimeError("shim failed")
+    monkeypatch.setattr(bp, "profile_components", broken)
+    res = bp.run("groot_n17", ["eager_bf16"], size="tiny", device="cpu", warmup=1, iterations=2, out_dir=None,
+                 compile_mode="none")
+    r = res["arms"]["eager_bf16"]
+    assert "error" not in r and r["median_ms"] > 0 and r["first_call_s"] > 0
+    assert r["components_error"].startswith("components: RuntimeError: shim failed")
+    assert "components" not in r
+    assert "profiling failed" in bp.table(res)

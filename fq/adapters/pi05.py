@@ -107,9 +107,13 @@ class PI05Adapter(VLAAdapter):
     def sites(self, loaded) -> list[SiteSpec]:
         return pi05_sites(loaded.model)
 
-    # lerobot's own compile path for pi0.5 compiles sample_actions whole; the latency protocol
-    # uses two cameras at 224 px and 200 language tokens.
-    compile_targets = (("model", "sample_actions"),)
+    # The latency protocol (fq.bench policy): what a compiled engine compiles, per reused component
+    # (lerobot's own compile_model compiles sample_actions whole: 10 unrolled denoising steps of
+    # the expert plus the prefix in one graph, minutes to compile). The prefix embedding (SigLIP +
+    # token embeddings) and the backbone's prefill run once per call; denoise_step is one graph
+    # replayed for every Euler step. The latency protocol uses two cameras at 224 px and 200
+    # language tokens.
+    compile_targets = (("model", "embed_prefix"), (BACKBONE, "forward"), ("model", "denoise_step"))
     latency_build = {"cameras": ("base_0_rgb", "left_wrist_0_rgb")}
 
     def latency_observation(self, model, seed: int = 0) -> dict:

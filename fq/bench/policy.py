@@ -9,10 +9,17 @@ compiled arms wrap the same submodules with torch.compile (CUDA graphs through
 mode="reduce-overhead"). Quantized arms are built with RTN weights and r = 1 for speed (the
 kernels' work does not depend on how codes were chosen: said in the output) and pass a
 correctness gate: their kernel path against the fq reference path on one observation.
+
+Per arm it also records ``build_s`` (load + quantize), ``first_call_s`` (the first call, with
+compilation and CUDA-graph capture) and, after the timed iterations, a short profiling pass:
+``components`` times every compile target the adapter names (compiled or not) per
+observation-to-action call, and on CUDA ``kernels`` sums one call's kernel time by category
+(fq kernels, float GEMM, attention, other) with the fq prologue launch count.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import platform
@@ -58,12 +65,24 @@ def _percentile(xs: list[float], q: float) -> float:
     return xs[lo] + (xs[hi] - xs[lo]) * (k - lo)
 
 
-def time_call(fn, warmup: int, iterations: int, device: torch.device) -> dict:
-    """Observation-to-action wall time per call (ms): synchronize around each call."""
-    for _ in range(warmup):
-        fn()
+def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize()
+
+
+def time_call(fn, warmup: int, iterations: int, device: torch.device) -> dict:
+    """Observation-to-action wall time per call (ms): synchronize around each call.
+
+    The first call (compilation, CUDA-graph capture, lazy initialization) is timed on its own
+    (``first_call_s``) and counts as the first of the ``warmup`` calls (made even if warmup = 0).
+    """
+    t = time.perf_counter()
+    fn()
+    _sync(device)
+    first_call_s = time.perf_counter() - t
+    for _ in range(warmup - 1):
+        fn()
+    _sync(device)
     ts = []
     for _ in range(iterations):
         if device.type == "cuda":
@@ -78,7 +97,7 @@ def time_call(fn, warmup: int, iterations: int, device: torch.device) -> dict:
             fn()
             ts.append((time.perf_counter() - t) * 1e3)
     return {"median_ms": statistics.median(ts), "p10_ms": _percentile(ts, 0.1), "p90_ms": _percentile(ts, 0.9),
-            "iterations": iterations, "warmup": warmup}
+            "iterations": iterations, "warmup": warmup, "first_call_s": first_call_s}
 
 
 def fast_build_preset(name: str):
@@ -89,11 +108,155 @@ def fast_build_preset(name: str):
     return replace(p, overrides=ovs, name=p.name + "+fastbuild")
 
 
-def compile_model(model, targets, mode: str) -> None:
-    """Wrap each (submodule path, method) the adapter names with torch.compile."""
+def compile_model(model, targets, mode: str, backend: str = "inductor") -> None:
+    """Wrap each (submodule path, method) the adapter names with torch.compile (``backend``
+    passed through: "eager" traces with dynamo only, for fast checks)."""
     for path, method in targets:
         mod = model.get_submodule(path) if path else model
-        setattr(mod, method, torch.compile(getattr(mod, method), mode=mode, dynamic=False))
+        setattr(mod, method, torch.compile(getattr(mod, method), mode=mode, backend=backend, dynamic=False))
+
+
+# --------------------------------------------------------------------------------------------
+# profiling pass: time per compile target, CUDA kernel time per category
+# --------------------------------------------------------------------------------------------
+
+_MISSING = object()
+FQ_KERNEL_NAMES = ("prologue_kernel", "skinny", "wgmma_kernel", "w4a16")
+# first match wins: fq before float GEMM (fq kernel signatures name GemmArgs), attention before
+# float GEMM (memory-efficient attention kernels are CUTLASS kernels)
+KERNEL_CATEGORIES = (("fq_kernels", ("fq",) + FQ_KERNEL_NAMES),
+                     ("attention", ("flash", "attention", "softmax", "sdpa", "fmha")),
+                     ("float_gemm", ("gemm", "gemv", "cutlass", "xmma", "sm90")))
+
+
+def target_name(path: str, method: str) -> str:
+    """The record key of one compile target, e.g. ``model.denoise_step``."""
+    return f"{path}.{method}" if path else method
+
+
+class _CallTimer:
+    """Stands in for one target method and times every call: CUDA events on the GPU (no
+    synchronization per call), perf_counter on the CPU."""
+
+    def __init__(self, fn, device: torch.device):
+        self.fn, self.device, self.spans = fn, device, []
+
+    def __call__(self, *args, **kwargs):
+        if self.device.type == "cuda":
+            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            s.record()
+            out = self.fn(*args, **kwargs)
+            e.record()
+            self.spans.append((s, e))
+        else:
+            t = time.perf_counter()
+            out = self.fn(*args, **kwargs)
+            self.spans.append((time.perf_counter() - t) * 1e3)
+        return out
+
+    def total_ms(self) -> float:
+        if self.device.type != "cuda":
+            return sum(self.spans)
+        _sync(self.device)
+        return sum(s.elapsed_time(e) for s, e in self.spans)
+
+
+@contextlib.contextmanager
+def timed_targets(model, targets, device: torch.device):
+    """Install a :class:`_CallTimer` on each (submodule path, method); yields {name: timer}.
+    The original attributes (a compiled wrapper, or none: the class method) are put back on exit."""
+    saved, timers = [], {}
+    try:
+        for path, method in targets:
+            mod = model.get_submodule(path) if path else model
+            saved.append((mod, method, mod.__dict__.get(method, _MISSING)))
+            timers[target_name(path, method)] = timer = _CallTimer(getattr(mod, method), device)
+            setattr(mod, method, timer)
+        yield timers
+    finally:
+        for mod, method, original in reversed(saved):
+            if original is _MISSING:
+                mod.__dict__.pop(method, None)
+            else:
+                setattr(mod, method, original)
+
+
+def profile_components(model, targets, fn, calls: int, device: torch.device) -> dict:
+    """Mean ms per observation-to-action call spent in each compile target, and its calls per
+    observation, over ``calls`` calls (after one untimed call with the timers in place: a
+    recompile the shims might cause is not counted). ``rest`` is the whole call minus the targets
+    (glue between them). The adapters' targets do not nest (a nested one would be counted twice).
+    On CUDA a target's time is the stream time between events recorded around its calls."""
+    with timed_targets(model, targets, device) as timers:
+        fn()
+        _sync(device)
+        for timer in timers.values():
+            timer.spans.clear()
+        t = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        _sync(device)
+        call_ms = (time.perf_counter() - t) * 1e3 / calls
+        comps = {name: {"ms_per_obs": timer.total_ms() / calls, "calls_per_obs": len(timer.spans) / calls}
+                 for name, timer in timers.items()}
+    return {"components": comps, "components_call_ms": call_ms,
+            "components_rest_ms": call_ms - sum(c["ms_per_obs"] for c in comps.values()),
+            "components_calls": calls}
+
+
+def kernel_category(name: str) -> str:
+    """fq_kernels / attention / float_gemm / other, from a CUDA kernel's (demangled) name."""
+    low = name.lower()
+    for category, keys in KERNEL_CATEGORIES:
+        if any(k in low for k in keys):
+            return category
+    return "other"
+
+
+def summarize_kernels(kernels, calls: int = 1) -> dict:
+    """(name, duration us) per kernel launch -> ms and launches per category per call, and
+    the fq prologue launches per call."""
+    cats = ("fq_kernels", "float_gemm", "attention", "other")
+    ms, launches = dict.fromkeys(cats, 0.0), dict.fromkeys(cats, 0)
+    prologue = 0
+    for name, us in kernels:
+        c = kernel_category(name)
+        ms[c] += us / 1e3 / calls
+        launches[c] += 1
+        prologue += "prologue" in name.lower()
+    return {"ms": ms, "launches": {c: n / calls for c, n in launches.items()}, "prologue_launches": prologue / calls,
+            "total_ms": sum(ms.values())}
+
+
+def profile_kernels(fn, device: torch.device) -> dict:
+    """One call under torch.profiler: CUDA kernel time by :func:`kernel_category` (memcpy and
+    memset count as other)."""
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize(device)
+    kernels = [(e.name, e.time_range.elapsed_us()) for e in prof.events() if e.device_type == DeviceType.CUDA]
+    if not kernels:
+        raise RuntimeError("torch.profiler recorded no CUDA kernels")
+    return summarize_kernels(kernels)
+
+
+def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device) -> None:
+    """The profiling pass into ``rec``; a failure of any piece goes to rec["components_error"]
+    and leaves the arm's timing alone."""
+    errors = []
+    try:
+        rec.update(profile_components(model, targets, fn, calls, device))
+    except Exception as e:
+        errors.append(f"components: {type(e).__name__}: {e}"[:300])
+    if device.type == "cuda":
+        try:
+            rec["kernels"] = profile_kernels(fn, device)
+        except Exception as e:
+            errors.append(f"kernels: {type(e).__name__}: {e}"[:300])
+    if errors:
+        rec["components_error"] = " | ".join(errors)
 
 
 def _load(adapter, size, device, dtype, seed):
@@ -112,7 +275,9 @@ def _load(adapter, size, device, dtype, seed):
 
 def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda", seed: int = 0,
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
-        compile_mode: str = "reduce-overhead") -> dict:
+        compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5) -> dict:
+    """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
+    profiling pass."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import set_backend
@@ -135,6 +300,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             raise ValueError(f"unknown arm '{arm}'; arms: {', '.join(ARMS)}")
         rec: dict = {}
         try:
+            t_build = time.perf_counter()
             torch.manual_seed(seed)
             loaded = _load(adapter, size, device, dtype, seed)
             model = loaded.model
@@ -142,12 +308,18 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                    else make_observation(model, batch=proto["batch"], seed=seed + 1))
             rec["observation"] = {k: list(v.shape) for k, v in obs.items()}
             noise = make_noise(model, batch=proto["batch"], seed=seed + 2)
+            _sync(dev)
+            rec["build_s"] = rec["load_s"] = time.perf_counter() - t_build
             if arm.startswith("fq_"):
+                t_quant = time.perf_counter()
                 preset = fast_build_preset(PRESET_OF[arm])
                 batches = [make_observation(model, batch=1, seed=100 + i) for i in range(calib_obs)]
                 res = quantize(model, adapter.sites(loaded),
                                lambda b: sample_actions(model, b, make_noise(model, 1, seed=7)), batches, preset,
                                backend="auto", seed=seed, reservoir=256, stats_device=device)
+                _sync(dev)
+                rec["quantize_s"] = time.perf_counter() - t_quant
+                rec["build_s"] = rec["load_s"] + rec["quantize_s"]
                 rec["storage"] = res.storage()
                 rec["sites"] = len(res.sites)
                 # correctness gate: kernel path against the reference path of the same quantized policy
@@ -158,8 +330,9 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rel = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
                 rec["gate"] = {"rel_l2": rel, "max_abs": float((out - ref).abs().max()), "pass": rel < 2e-2}
             if arm != "eager_bf16" and compile_mode != "none":
-                compile_model(model, targets, compile_mode)
+                compile_model(model, targets, compile_mode, compile_backend)
                 rec["compile_mode"] = compile_mode
+                rec["compile_backend"] = compile_backend
             if dev.type == "cuda":
                 torch.cuda.synchronize()
                 torch.cuda.reset_peak_memory_stats()
@@ -167,6 +340,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             if dev.type == "cuda":
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
+            if profile_calls > 0:
+                profile_arm(rec, model, targets, lambda: sample_actions(model, obs, noise), profile_calls, dev)
         except Exception as e:  # an arm that fails is reported, the others still run
             rec["error"] = f"{type(e).__name__}: {e}"[:500]
         result["arms"][arm] = rec
@@ -199,8 +374,10 @@ def _derive(result: dict) -> None:
 
 
 def table(result: dict) -> str:
+    """The arms table, then the component breakdown (:func:`component_table`)."""
     lines = [f"{result['policy']} ({result['size']}) on {result['device']}, {result['date']}, commit {result['commit']}",
-             f"{'arm':14s} {'median ms':>10s} {'p10':>8s} {'p90':>8s} {'x eager':>8s} {'x comp':>8s} {'proj MB':>9s} {'peak MiB':>9s}  gate"]
+             f"{'arm':14s} {'median ms':>10s} {'p10':>8s} {'p90':>8s} {'x eager':>8s} {'x comp':>8s} {'proj MB':>9s} "
+             f"{'peak MiB':>9s} {'build s':>8s} {'1st s':>7s}  gate"]
     for a, r in result["arms"].items():
         if "error" in r:
             lines.append(f"{a:14s} ERROR {r['error'][:100]}")
@@ -209,11 +386,56 @@ def table(result: dict) -> str:
         g = r.get("gate")
         lines.append(f"{a:14s} {r['median_ms']:10.2f} {r['p10_ms']:8.2f} {r['p90_ms']:8.2f} "
                      f"{r.get('speedup_vs_eager', float('nan')):8.2f} {r.get('speedup_vs_compiled', float('nan')):8.2f} "
-                     f"{st.get('quantized_projections_MB', float('nan')):9.1f} {r.get('peak_gpu_memory_MiB', float('nan')):9.0f}  "
+                     f"{st.get('quantized_projections_MB', float('nan')):9.1f} {r.get('peak_gpu_memory_MiB', float('nan')):9.0f} "
+                     f"{r.get('build_s', float('nan')):8.1f} {r.get('first_call_s', float('nan')):7.1f}  "
                      f"{'' if g is None else ('pass' if g['pass'] else 'FAIL') + f' rel {g['rel_l2']:.1e}'}")
     if "compilation_share_of_reduction" in result:
         lines.append(f"compilation explains {result['compilation_share_of_reduction']:.0%} of the eager-to-W4A4 reduction")
+    lines += component_table(result)
     return "\n".join(lines)
+
+
+def _short(name: str, width: int = 40) -> str:
+    """A target name for the table: long submodule paths keep their last two parts."""
+    return name if len(name) <= width else "..." + ".".join(name.split(".")[-2:])
+
+
+def _cell(ms: float | None, calls: float | None = None) -> str:
+    if ms is None:
+        return f"{'-':>16s}"
+    return f"{ms:9.2f}" + (f" x{calls:<5.3g}" if calls is not None else " " * 7)
+
+
+def component_table(result: dict) -> list[str]:
+    """Per compile target, ms per observation and calls per observation for every arm (then the
+    rest of the call); on CUDA, kernel ms per category and fq prologue launches per call."""
+    arms = {a: r for a, r in result["arms"].items() if "error" not in r}
+    if not any("components" in r or "kernels" in r or "components_error" in r for r in arms.values()):
+        return []
+    names = list(dict.fromkeys(n for r in arms.values() for n in r.get("components", {})))
+    w = max([len(_short(n)) for n in names] + [22])
+    calls = next((r["components_calls"] for r in arms.values() if "components_calls" in r), None)
+    lines = ["", f"components: ms per observation-to-action call (x calls per call), profiling pass of {calls} calls",
+             f"{'':{w}s} " + " ".join(f"{a:>16s}" for a in arms)]
+    for n in names:
+        lines.append(f"{_short(n):{w}s} " + " ".join(
+            _cell(r["components"][n]["ms_per_obs"], r["components"][n]["calls_per_obs"]) if n in r.get("components", {})
+            else _cell(None) for r in arms.values()))
+    for key, label in (("components_rest_ms", "rest (between targets)"), ("components_call_ms", "whole call")):
+        lines.append(f"{label:{w}s} " + " ".join(_cell(r.get(key)) for r in arms.values()))
+    if any("kernels" in r for r in arms.values()):
+        lines.append("CUDA kernels of one call: ms (x launches)")
+        for c in ("fq_kernels", "float_gemm", "attention", "other", "total"):
+            lines.append(f"{'  ' + c + ' ms':{w}s} " + " ".join(
+                _cell(None) if "kernels" not in r else
+                _cell(r["kernels"]["total_ms"] if c == "total" else r["kernels"]["ms"][c],
+                      None if c == "total" else r["kernels"]["launches"][c]) for r in arms.values()))
+        lines.append(f"{'  fq prologue launches':{w}s} " + " ".join(
+            f"{r['kernels']['prologue_launches']:16.0f}" if "kernels" in r else _cell(None) for r in arms.values()))
+    for a, r in arms.items():
+        if "components_error" in r:
+            lines.append(f"{a}: profiling failed: {r['components_error'][:200]}")
+    return lines
 
 
 def main(argv=None) -> int:
@@ -226,8 +448,12 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--compile-mode", default="reduce-overhead", help="torch.compile mode, or 'none'")
+    p.add_argument("--compile-backend", default="inductor", help="torch.compile backend ('eager': dynamo only)")
+    p.add_argument("--profile-calls", type=int, default=5,
+                   help="calls in the per-component profiling pass after the timed iterations (0: skip)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
-        iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode)
+        iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
+        profile_calls=a.profile_calls)
     return 0
