@@ -190,3 +190,21 @@ def test_profiling_failure_keeps_timing(monkeypatch):
     assert r["components_error"].startswith("components: RuntimeError: shim failed")
     assert "components" not in r
     assert "profiling failed" in bp.table(res)
+
+
+def test_groot_latency_prepare_keeps_actions_and_skips_the_cache():
+    """GR00T's latency preparation (every arm) turns off the backbone's unused key/value cache:
+    the actions are bit-identical and the language model is no longer asked to fill a cache."""
+    from fq.policies.build import make_noise, sample_actions
+    adapter, model = _tiny("groot_n17")
+    obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
+    lm = model.backbone.model.model.language_model
+    seen = []
+    hook = lm.register_forward_pre_hook(lambda m, a, kw: seen.append(kw.get("use_cache")), with_kwargs=True)
+    ref = sample_actions(model, obs, noise)
+    assert "use_cache=False" in adapter.latency_prepare(model)
+    out = sample_actions(model, obs, noise)
+    hook.remove()
+    assert torch.equal(out, ref)
+    assert lm.config.use_cache is False
+    assert seen and seen[-1] in (None, False)

@@ -152,3 +152,16 @@ class GrootN17Adapter(VLAAdapter):
     def latency_observation(self, model, seed: int = 0) -> dict:
         from ..policies.build import make_observation
         return make_observation(model, batch=1, seed=seed, n_images=2)
+
+    def latency_prepare(self, model) -> str:
+        """Same for every arm of the latency protocol: the backbone is called once per observation
+        and its key/value cache is never read, so it is not filled (outputs are unchanged; a filled
+        cache also makes torch.compile re-specialise the attention once per layer)."""
+        vlm = model.backbone.model
+        cfgs = (getattr(vlm, "config", None), getattr(getattr(vlm, "config", None), "text_config", None),
+                getattr(model.get_submodule(LANGUAGE), "config", None))
+        for cfg in cfgs:
+            if cfg is not None and hasattr(cfg, "use_cache"):
+                cfg.use_cache = False
+        return "backbone use_cache=False"
+

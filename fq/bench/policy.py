@@ -304,6 +304,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             torch.manual_seed(seed)
             loaded = _load(adapter, size, device, dtype, seed)
             model = loaded.model
+            if hasattr(adapter, "latency_prepare"):  # identical in every arm
+                rec["prepared"] = adapter.latency_prepare(model)
             obs = (adapter.latency_observation(model, seed + 1) if hasattr(adapter, "latency_observation")
                    else make_observation(model, batch=proto["batch"], seed=seed + 1))
             rec["observation"] = {k: list(v.shape) for k, v in obs.items()}
