@@ -19,6 +19,7 @@ observation-to-action call, and on CUDA ``kernels`` sums one call's kernel time 
 from __future__ import annotations
 
 import argparse
+import gc
 import contextlib
 import datetime as _dt
 import json
@@ -347,18 +348,30 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         except Exception as e:  # an arm that fails is reported, the others still run
             rec["error"] = f"{type(e).__name__}: {e}"[:500]
         result["arms"][arm] = rec
-        del rec
+        # Free this arm's policy, compiled graphs and CUDA-graph pools before the next arm loads, so
+        # each arm's peak memory is its own.
+        rec = model = loaded = res = None
+        torch._dynamo.reset()
+        gc.collect()
         if dev.type == "cuda":
             torch.cuda.empty_cache()
         print(json.dumps({arm: result["arms"][arm]}, default=str)[:400], flush=True)
+        _write(result, out_dir, partial=arm != arms[-1])  # nothing measured is lost if a later arm dies
     _derive(result)
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        name = f"policy-{policy}-{result['device'].replace(' ', '_')}-{result['date']}.json"
-        (out_dir / name).write_text(json.dumps(result, indent=1, default=str))
-        result["written"] = str(out_dir / name)
+    _write(result, out_dir, partial=False)
     print(table(result))
     return result
+
+
+def _write(result: dict, out_dir: Path | None, partial: bool) -> None:
+    """results/bench/policy-<policy>-<device>-<date>.json (rewritten after every arm)."""
+    if out_dir is None:
+        return
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = f"policy-{result['policy']}-{result['device'].replace(' ', '_')}-{result['date']}.json"
+    result["partial"] = partial
+    (out_dir / name).write_text(json.dumps(result, indent=1, default=str))
+    result["written"] = str(out_dir / name)
 
 
 def _derive(result: dict) -> None:
