@@ -20,6 +20,10 @@ from .errors import KernelUnavailableError, SiteError
 from .integer import integer_linear
 from .quant import pack_int4, qmax, quantize_activations, quantize_activations_static, unpack_int4
 from .transforms import BlockHadamard, IdentityRotation, Transform
+from .compile_passes import install as _install_compile_pass
+
+# Compiled graphs: a site's prologue runs once for all its consumers (fq/compile_passes.py).
+_install_compile_pass()
 
 BACKENDS = ("auto", "reference", "kernel")
 
@@ -82,8 +86,8 @@ class SitePrologue(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(codes int8 [..., d], delta [...]) for x [..., d]; cached for the same input tensor."""
         # The cache holds x itself, so an identity match cannot come from a recycled address.
-        # Inside torch.compile the graph is functional: identical prologue calls are left to
-        # the compiler's common-subexpression elimination instead.
+        # Inside torch.compile the graph is functional: the identical prologue calls of a site's
+        # consumers are merged by fq.compile_passes (the compilers do not merge custom ops).
         compiling = torch.compiler.is_compiling()
         if not compiling and self._cache is not None and self._cache[0] is x and self._cache[1] == x._version:
             return self._cache[2]

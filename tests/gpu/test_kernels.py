@@ -275,3 +275,37 @@ def test_compute_sanitizer_memcheck():
     assert proc.returncode == 0, tail
     assert "ERROR SUMMARY: 0 errors" in proc.stdout + proc.stderr, tail
     assert "sanitize_kernels: ok" in proc.stdout, tail
+
+
+def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
+    """q/k/v behind one SitePrologue, under torch.compile (CUDA graphs): one prologue kernel per
+    call (fq.compile_passes merges the consumers' identical prologue calls), same outputs."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from fq.qlinear import QuantLinear, SitePrologue
+    from fq.transforms import BlockHadamard, Transform
+    d = 1024
+    pro = SitePrologue("blk.qkv", Transform.fold_before(torch.rand(d, generator=rng) + 0.5, BlockHadamard(64)),
+                       bits=4).to(DEV)
+    mods = []
+    for i, n in enumerate((1024, 256, 256)):
+        codes = torch.randint(-7, 8, (n, d), generator=rng, dtype=torch.int8)
+        mods.append(QuantLinear(f"c{i}", codes, torch.rand(n, generator=rng) * 1e-2 + 1e-3, None, 4, pro,
+                                torch.bfloat16).to(DEV))
+
+    def f(x):
+        return [m(x) for m in mods]
+    x = _rand_x(rng, 50, d, torch.bfloat16).to(DEV)
+    eager = f(x)
+    torch._dynamo.reset()
+    g = torch.compile(f, mode="reduce-overhead")
+    for _ in range(3):
+        got = g(x)
+    for a, b in zip(got, eager):
+        assert torch.equal(a, b)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        g(x)
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    assert sum("prologue" in n for n in names) == 1, [n for n in names if "fq" in n]

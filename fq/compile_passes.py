@@ -1,0 +1,100 @@
+"""A graph pass that lets torch.compile run a site's prologue once for all its consumers.
+
+Eagerly, :class:`fq.qlinear.SitePrologue` caches ``(codes, delta)`` per input tensor, so q/k/v
+(or gate/up) behind one site quantize their shared input once. Inside a compiled graph that
+cache is off (the graph must be functional), and neither Dynamo, AOTAutograd nor Inductor merges
+two identical calls of a custom op (checked: three calls stay three). This pass does: it is a
+common-subexpression elimination over the call_function nodes whose target is a functional,
+deterministic operator overload (no mutated or aliased arguments, no random tag), keyed on the
+target and its (already merged) arguments. The prologue's inputs reach it through views that
+each consumer builds itself (``reshape(-1, d)``), so those are merged first, in the same sweep.
+
+:func:`install` chains it into ``torch._inductor.config.post_grad_custom_pre_pass``; importing
+:mod:`fq.qlinear` installs it. It changes no result: merged nodes compute the same value from the
+same inputs.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
+
+
+def _pure(target: Any) -> bool:
+    """A functional, deterministic operator: safe to compute once for identical arguments."""
+    if not isinstance(target, torch._ops.OpOverload):
+        return False
+    if torch.Tag.nondeterministic_seeded in target.tags or torch.Tag.nondeterministic_bitwise in target.tags:
+        return False
+    schema = target._schema
+    if schema.is_mutable or any(a.alias_info is not None and a.alias_info.is_write for a in schema.arguments):
+        return False
+    return True
+
+
+def _key(x: Any) -> Any:
+    """A hashable stand-in for a node argument (nodes by identity, containers element-wise)."""
+    if isinstance(x, (list, tuple)):
+        return (type(x).__name__, tuple(_key(v) for v in x))
+    if isinstance(x, dict):
+        return ("dict", tuple(sorted((k, _key(v)) for k, v in x.items())))
+    if isinstance(x, (torch.dtype, torch.device, torch.layout, torch.memory_format)):
+        return ("torch", str(x))
+    if isinstance(x, float) and x != x:  # NaN constants never compare equal: keep them apart
+        return ("nan", id(x))
+    try:
+        hash(x)
+    except TypeError:
+        return ("id", id(x))
+    return (type(x).__name__, x)
+
+
+def merge_identical_pure_calls(graph: torch.fx.Graph) -> int:
+    """Replace every pure call that repeats an earlier one (same target, same arguments) by the
+    earlier node; returns how many nodes were removed."""
+    seen: dict[Any, torch.fx.Node] = {}
+    removed = 0
+    for node in list(graph.nodes):
+        if node.op != "call_function" or not _pure(node.target):
+            continue
+        if not node.all_input_nodes:  # factories (empty, full, ...): nothing to share, buffers stay apart
+            continue
+        try:
+            key = (node.target, _key(node.args), _key(node.kwargs))
+            hash(key)
+        except TypeError:
+            continue
+        prev = seen.get(key)
+        if prev is None:
+            seen[key] = node
+            continue
+        node.replace_all_uses_with(prev)
+        graph.erase_node(node)
+        removed += 1
+    return removed
+
+
+class MergeIdenticalPureCalls(CustomGraphPass):
+    """Inductor custom pass wrapper (with a uuid, so the FX graph cache stays on)."""
+
+    def __init__(self, then=None):
+        self.then = then
+
+    def __call__(self, graph: torch.fx.Graph) -> None:
+        merge_identical_pure_calls(graph)
+        if self.then is not None:
+            self.then(graph)
+
+    def uuid(self) -> Any:
+        inner = self.then.uuid() if isinstance(self.then, CustomGraphPass) else (None if self.then is None else id(self.then))
+        return (get_hash_for_files((__file__,)), inner)
+
+
+def install() -> None:
+    """Put the pass in front of any post-grad pre-pass already configured (idempotent)."""
+    from torch._inductor import config
+    current = config.post_grad_custom_pre_pass
+    if isinstance(current, MergeIdenticalPureCalls):
+        return
+    config.post_grad_custom_pre_pass = MergeIdenticalPureCalls(current)

@@ -1,0 +1,82 @@
+"""fq.compile_passes: identical pure calls (a site's prologue behind q/k/v) are merged in compiled
+graphs, and nothing else changes."""
+import torch
+
+import fq.qlinear  # noqa: F401  (installs the pass)
+from fq.compile_passes import MergeIdenticalPureCalls, merge_identical_pure_calls
+
+CALLS = {"n": 0}
+
+
+@torch.library.custom_op("fqtest::pro", mutates_args=())
+def _pro(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    CALLS["n"] += 1
+    d = x.abs().amax(-1).clamp_min(1e-12) / 7
+    return torch.round(x / d[:, None]).to(torch.int8), d
+
+
+@_pro.register_fake
+def _(x):
+    return torch.empty_like(x, dtype=torch.int8), x.new_empty(x.shape[:-1])
+
+
+def _three_consumers(x, w1, w2, w3):
+    outs = []
+    for w in (w1, w2, w3):  # each consumer flattens its input itself, as QuantLinear does
+        c, d = torch.ops.fqtest.pro(x.reshape(-1, x.shape[-1]))
+        outs.append((c.float() @ w) * d[:, None])
+    return outs
+
+
+def test_install_is_in_inductor_config_once():
+    from torch._inductor import config
+    import fq.compile_passes as cp
+    assert isinstance(config.post_grad_custom_pre_pass, MergeIdenticalPureCalls)
+    before = config.post_grad_custom_pre_pass
+    cp.install()
+    assert config.post_grad_custom_pre_pass is before
+
+
+def test_compiled_site_runs_its_prologue_once(rng):
+    x = torch.randn(2, 5, 16, generator=rng)
+    ws = [torch.randn(16, n, generator=rng) for n in (8, 4, 4)]
+    torch._dynamo.reset()
+    f = torch.compile(_three_consumers, backend="inductor")
+    f(x, *ws)
+    CALLS["n"] = 0
+    got = f(x, *ws)
+    assert CALLS["n"] == 1
+    for a, b in zip(got, _three_consumers(x, *ws)):
+        torch.testing.assert_close(a, b)
+
+
+def test_pass_keeps_distinct_and_random_calls():
+    """Different arguments, random ops and factories are never merged."""
+    def g(x, y):
+        a = torch.ops.fqtest.pro(x)[1]
+        b = torch.ops.fqtest.pro(y)[1]          # other input: kept
+        r1 = torch.rand_like(x)
+        r2 = torch.rand_like(x)                 # random: kept
+        e1 = torch.zeros(3)
+        e2 = torch.zeros(3)                     # factories: kept
+        return a, b, r1, r2, e1, e2
+    gm = torch.fx.experimental.proxy_tensor.make_fx(g)(torch.randn(4, 6), torch.randn(4, 6))
+    n_before = len(list(gm.graph.nodes))
+    removed = merge_identical_pure_calls(gm.graph)
+    assert removed == 0 and len(list(gm.graph.nodes)) == n_before
+
+
+def test_pass_merges_repeated_views_and_ops():
+    def h(x):
+        return torch.ops.fqtest.pro(x.reshape(-1, 6))[0], torch.ops.fqtest.pro(x.reshape(-1, 6))[0]
+    gm = torch.fx.experimental.proxy_tensor.make_fx(h)(torch.randn(2, 2, 6))
+    targets = [n.target for n in gm.graph.nodes if n.op == "call_function"]
+    assert targets.count(torch.ops.fqtest.pro.default) == 2
+    assert merge_identical_pure_calls(gm.graph) >= 2  # the second reshape and the second prologue
+    gm.graph.lint()
+    gm.recompile()
+    targets = [n.target for n in gm.graph.nodes if n.op == "call_function"]
+    assert targets.count(torch.ops.fqtest.pro.default) == 1
+    x = torch.randn(2, 2, 6)
+    a, b = gm(x)
+    assert torch.equal(a, b) and torch.equal(a, h(x)[0])
