@@ -192,6 +192,9 @@ def run_sweep(shapes, ms, log=print):
                     for split in (1, 2, 4, 8):
                         if split <= (K + 127) // 128:
                             cfgs.append((1, nt, wr, split))
+                for wr in (2, 4) if nt == 8 else (2,):  # resident activations, one wave or half a wave
+                    if K * nt * 8 <= 160 * 1024:
+                        cfgs += [(5, nt, wr, 0), (5, nt, wr, 66)]
             if M >= 64 and cc == (9, 0):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)):
                     cfgs.append((3, wgm, wgn, bn))

@@ -31,6 +31,7 @@ namespace fqk {
 namespace {
 
 constexpr int BK = 128;
+constexpr int kResidentSmemMax = 220 * 1024;  // one CTA per SM at most, within the 227 KB opt-in
 constexpr int THREADS = 256;
 constexpr int WARPS = 8;
 
@@ -60,6 +61,96 @@ struct Tr {
   static constexpr int B_PIECES = NT * 8 * KS * BP;
   static_assert(A_PIECES % THREADS == 0 && B_PIECES % THREADS == 0, "piece counts");
 };
+
+// Epilogue of 8 consecutive output channels n .. n+7 of token m (eq. integer / W4A16).
+template <int MODE, typename Acc>
+FQ_DEV void store_tile_row8(const GemmArgs& g, int m, int n, const Acc (&sum)[8], bool has_bias, bool vec) {
+  const int M = g.M, N = g.N;
+  if (m >= M || n >= N) return;
+  float y[8];
+  if constexpr (MODE == W4A16) {
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+      const int nn = min(n + i, N - 1);
+      const float yy = __fmul_rn(sum[i], g.w_scale[nn]);
+      y[i] = has_bias ? __fadd_rn(yy, g.bias[nn]) : yy;
+    }
+  } else {
+    const float d = g.delta[m];
+#pragma unroll
+    for (int i = 0; i < 8; ++i) {
+      const int nn = min(n + i, N - 1);
+      const int acc_i = (MODE == W4A4_S8) ? (sum[i] >> 4) : sum[i];
+      y[i] = epi_int(acc_i, d, g.w_scale[nn], has_bias ? g.bias[nn] : 0.f, has_bias);
+    }
+  }
+  const size_t o = static_cast<size_t>(m) * N + n;
+  if (vec && n + 8 <= N) {
+    store8(g.out, g.out_dtype, o, y);
+  } else {
+#pragma unroll
+    for (int i = 0; i < 8; ++i)
+      if (n + i < N) store1(g.out, g.out_dtype, o + i, y[i]);
+  }
+}
+
+// One 128-channel chunk of the integer modes: weight rows `row`, `row + 8` of the slice at `As`
+// (row stride `astride`) against the NT token tiles of the slice at `Bs` (row stride `bstride`),
+// with the k-slot assignment of the header comment.
+template <int MODE, int NT>
+FQ_DEV void mma_chunk_int(int (&acc)[NT][4], uint32_t As, uint32_t Bs, int row, int gq, int tq, int astride,
+                          int bstride) {
+  constexpr int NSTEP = (MODE == W4A4_S4) ? 2 : 4;
+  uint32_t a[NSTEP][4];
+  if constexpr (MODE == W8A8) {
+    const uint32_t pg = As + row * astride + tq * 32, ph = As + (row + 8) * astride + tq * 32;
+    const uint4 g0 = lds128(pg), g1 = lds128(pg + 16), h0 = lds128(ph), h1 = lds128(ph + 16);
+    const uint32_t ug[8] = {g0.x, g0.y, g0.z, g0.w, g1.x, g1.y, g1.z, g1.w};
+    const uint32_t uh[8] = {h0.x, h0.y, h0.z, h0.w, h1.x, h1.y, h1.z, h1.w};
+#pragma unroll
+    for (int s = 0; s < 4; ++s) {
+      a[s][0] = ug[2 * s];
+      a[s][1] = uh[2 * s];
+      a[s][2] = ug[2 * s + 1];
+      a[s][3] = uh[2 * s + 1];
+    }
+  } else {
+    const uint4 wg = lds128(As + row * astride + tq * 16);
+    const uint4 wh = lds128(As + (row + 8) * astride + tq * 16);
+    const uint32_t ug[4] = {wg.x, wg.y, wg.z, wg.w};
+    const uint32_t uh[4] = {wh.x, wh.y, wh.z, wh.w};
+    if constexpr (MODE == W4A4_S8) {
+#pragma unroll
+      for (int s = 0; s < 4; ++s) {
+        unpack8_x16(ug[s], a[s][0], a[s][2]);
+        unpack8_x16(uh[s], a[s][1], a[s][3]);
+      }
+    } else {
+#pragma unroll
+      for (int s = 0; s < 2; ++s) {
+        a[s][0] = ug[2 * s];
+        a[s][1] = uh[2 * s];
+        a[s][2] = ug[2 * s + 1];
+        a[s][3] = uh[2 * s + 1];
+      }
+    }
+  }
+#pragma unroll
+  for (int j = 0; j < NT; ++j) {
+    const uint32_t bb = Bs + (j * 8 + gq) * bstride + tq * 32;
+    const uint4 v0 = lds128(bb), v1 = lds128(bb + 16);
+    const uint32_t bw[8] = {v0.x, v0.y, v0.z, v0.w, v1.x, v1.y, v1.z, v1.w};
+    if constexpr (MODE == W4A4_S4) {
+#pragma unroll
+      for (int s = 0; s < 2; ++s)
+        mma_s4(acc[j], a[s][0], a[s][1], a[s][2], a[s][3], pack8_s4(bw[4 * s], bw[4 * s + 1]),
+               pack8_s4(bw[4 * s + 2], bw[4 * s + 3]));
+    } else {
+#pragma unroll
+      for (int s = 0; s < 4; ++s) mma_s8(acc[j], a[s][0], a[s][1], a[s][2], a[s][3], bw[2 * s], bw[2 * s + 1]);
+    }
+  }
+}
 
 template <int MODE, typename T16, int NT, int RT>
 __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int split, int* __restrict__ ws,
@@ -195,56 +286,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
           }
       }
     } else {
-      constexpr int NSTEP = (MODE == W4A4_S4) ? 2 : 4;
-      uint32_t a[NSTEP][4];
-      if constexpr (MODE == W8A8) {
-        const uint32_t pg = As + row * C::ASTRIDE + tq * 32, ph = As + (row + 8) * C::ASTRIDE + tq * 32;
-        const uint4 g0 = lds128(pg), g1 = lds128(pg + 16), h0 = lds128(ph), h1 = lds128(ph + 16);
-        const uint32_t ug[8] = {g0.x, g0.y, g0.z, g0.w, g1.x, g1.y, g1.z, g1.w};
-        const uint32_t uh[8] = {h0.x, h0.y, h0.z, h0.w, h1.x, h1.y, h1.z, h1.w};
-#pragma unroll
-        for (int s = 0; s < 4; ++s) {
-          a[s][0] = ug[2 * s];
-          a[s][1] = uh[2 * s];
-          a[s][2] = ug[2 * s + 1];
-          a[s][3] = uh[2 * s + 1];
-        }
-      } else {
-        const uint4 wg = lds128(As + row * C::ASTRIDE + tq * 16);
-        const uint4 wh = lds128(As + (row + 8) * C::ASTRIDE + tq * 16);
-        const uint32_t ug[4] = {wg.x, wg.y, wg.z, wg.w};
-        const uint32_t uh[4] = {wh.x, wh.y, wh.z, wh.w};
-        if constexpr (MODE == W4A4_S8) {
-#pragma unroll
-          for (int s = 0; s < 4; ++s) {
-            unpack8_x16(ug[s], a[s][0], a[s][2]);
-            unpack8_x16(uh[s], a[s][1], a[s][3]);
-          }
-        } else {
-#pragma unroll
-          for (int s = 0; s < 2; ++s) {
-            a[s][0] = ug[2 * s];
-            a[s][1] = uh[2 * s];
-            a[s][2] = ug[2 * s + 1];
-            a[s][3] = uh[2 * s + 1];
-          }
-        }
-      }
-#pragma unroll
-      for (int j = 0; j < NT; ++j) {
-        const uint32_t bb = Bs + (j * 8 + gq) * C::BSTRIDE + tq * 32;
-        const uint4 v0 = lds128(bb), v1 = lds128(bb + 16);
-        const uint32_t bw[8] = {v0.x, v0.y, v0.z, v0.w, v1.x, v1.y, v1.z, v1.w};
-        if constexpr (MODE == W4A4_S4) {
-#pragma unroll
-          for (int s = 0; s < 2; ++s)
-            mma_s4(acc[j], a[s][0], a[s][1], a[s][2], a[s][3], pack8_s4(bw[4 * s], bw[4 * s + 1]),
-                   pack8_s4(bw[4 * s + 2], bw[4 * s + 3]));
-        } else {
-#pragma unroll
-          for (int s = 0; s < 4; ++s) mma_s8(acc[j], a[s][0], a[s][1], a[s][2], a[s][3], bw[2 * s], bw[2 * s + 1]);
-        }
-      }
+      mma_chunk_int<MODE, NT>(acc, As, Bs, row, gq, tq, C::ASTRIDE, C::BSTRIDE);
     }
   }
 
@@ -272,33 +314,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
   const bool vec = (N % 8 == 0) && ((reinterpret_cast<uintptr_t>(g.out) & 15) == 0);
 
   auto epilogue = [&](int tok, int rg, const Acc (&sum)[8]) {
-    const int m = m0 + tok, n = n0 + rg * 8;
-    if (m >= M || n >= N) return;
-    float y[8];
-    if constexpr (MODE == W4A16) {
-#pragma unroll
-      for (int i = 0; i < 8; ++i) {
-        const int nn = min(n + i, N - 1);
-        const float yy = __fmul_rn(sum[i], g.w_scale[nn]);
-        y[i] = has_bias ? __fadd_rn(yy, g.bias[nn]) : yy;
-      }
-    } else {
-      const float d = g.delta[m];
-#pragma unroll
-      for (int i = 0; i < 8; ++i) {
-        const int nn = min(n + i, N - 1);
-        const int acc_i = (MODE == W4A4_S8) ? (sum[i] >> 4) : sum[i];
-        y[i] = epi_int(acc_i, d, g.w_scale[nn], has_bias ? g.bias[nn] : 0.f, has_bias);
-      }
-    }
-    const size_t o = static_cast<size_t>(m) * N + n;
-    if (vec && n + 8 <= N) {
-      store8(g.out, g.out_dtype, o, y);
-    } else {
-#pragma unroll
-      for (int i = 0; i < 8; ++i)
-        if (n + i < N) store1(g.out, g.out_dtype, o + i, y[i]);
-    }
+    store_tile_row8<MODE>(g, m0 + tok, n0 + rg * 8, sum, has_bias, vec);
   };
 
   if (split == 1) {
@@ -363,6 +379,171 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
   if (tid == 0) ctr[tile] = 0;  // ready for the next launch
 }
 
+// ---------------------------------------------------------------------------------------------
+// Resident-activation variant (integer modes, one token group of up to 64 tokens, no split-K):
+// a CTA loads its tokens' codes for the whole K into shared memory once, then streams the
+// weights of a contiguous range of row tiles through the cp.async ring without stopping at tile
+// boundaries (the reduction and epilogue of one tile overlap the loads of the next). Against the
+// kernel above this reads the activations from L2 once per CTA instead of once per row tile and
+// keeps more weight bytes in flight across tiles. Same k-slot assignment, same epilogue, so the
+// outputs are the same bits.
+template <int MODE, int NT, int RT>
+struct RTr {
+  using B = Tr<MODE, NT, RT>;
+  static constexpr int KS = B::KS, BM = B::BM;
+  static constexpr int RING = B::A_BYTES;                        // weight bytes per stage
+  static constexpr int STAGES = 6;
+  static constexpr int B_CHUNK = NT * 8 * B::BSTRIDE;            // one 128-channel chunk of tokens
+  static constexpr int RED_BYTES = B::RED_BYTES;
+  static int act_bytes(int K) { return ((K + BK - 1) / BK) * B_CHUNK; }
+  static int smem(int K) { return STAGES * RING + RED_BYTES + act_bytes(K); }
+};
+
+template <int MODE, int NT, int RT>
+__global__ void __launch_bounds__(THREADS, 1) skinny_resident_kernel(GemmArgs g) {
+  using C = Tr<MODE, NT, RT>;
+  using R = RTr<MODE, NT, RT>;
+  constexpr int STAGES = R::STAGES;
+  constexpr int KS = C::KS;
+  extern __shared__ __align__(16) uint8_t smem[];
+  const int tid = threadIdx.x;
+  const int warp = tid >> 5, lane = tid & 31, gq = lane >> 2, tq = lane & 3;
+  const int rt = warp % RT, ks = warp / RT;
+  const int M = g.M, N = g.N, K = g.K;
+  const int KC = (K + BK - 1) / BK;
+  const int nst = (KC + KS - 1) / KS;                 // stages per row tile
+  const int n_tiles = (N + C::BM - 1) / C::BM;
+  const int t_begin = static_cast<int>((static_cast<long long>(blockIdx.x) * n_tiles) / gridDim.x);
+  const int t_end = static_cast<int>((static_cast<long long>(blockIdx.x + 1) * n_tiles) / gridDim.x);
+  const int total = (t_end - t_begin) * nst;          // (tile, stage) steps of this CTA
+  const size_t wrow = static_cast<size_t>(K) * C::WBITS / 8;
+  const uint8_t* W = reinterpret_cast<const uint8_t*>(g.w);
+  const uint8_t* Bg = reinterpret_cast<const uint8_t*>(g.a);
+  const uint32_t ring = smem_u32(smem);
+  const uint32_t act = ring + STAGES * R::RING + R::RED_BYTES;
+  int* red = reinterpret_cast<int*>(smem + STAGES * R::RING);
+
+  auto load_w = [&](int slot, int step) {  // the weight slices of one (tile, stage) step
+    const int tile = t_begin + step / nst, st = step % nst;
+    const int n0 = tile * C::BM;
+    const uint32_t dst0 = ring + slot * R::RING;
+#pragma unroll
+    for (int i0 = 0; i0 < C::A_PIECES; i0 += THREADS) {
+      const int i = i0 + tid;
+      const int p = i % C::AP, kk = (i / C::AP) % KS, r = i / (C::AP * KS);
+      const int chunk = st * KS + kk;
+      const int n = n0 + r;
+      const int kch = chunk * BK + p * (C::WBITS == 4 ? 32 : 16);
+      const bool ok = (chunk < KC) && (n < N) && (kch < K);
+      const uint8_t* src = ok ? W + n * wrow + static_cast<size_t>(chunk) * C::AROW + p * 16 : W;
+      cp_async16(dst0 + kk * C::A_SLICE + r * C::ASTRIDE + p * 16, src, ok);
+    }
+  };
+
+  pdl_trigger();
+#pragma unroll
+  for (int s = 0; s < STAGES - 1; ++s) {  // weights first: they do not depend on the prologue
+    if (s < total) load_w(s, s);
+    cp_async_commit();
+  }
+  pdl_wait();
+  {  // every token code of the group, once: [chunk][token][BSTRIDE]
+    const int pieces = KC * NT * 8 * C::BP;
+    for (int i = tid; i < pieces; i += THREADS) {
+      const int p = i % C::BP, r = (i / C::BP) % (NT * 8), chunk = i / (C::BP * NT * 8);
+      const int kch = chunk * BK + p * 16;
+      const bool ok = (r < M) && (kch < K);
+      const uint8_t* src = ok ? Bg + static_cast<size_t>(r) * K + kch : Bg;
+      cp_async16(act + chunk * R::B_CHUNK + r * C::BSTRIDE + p * 16, src, ok);
+    }
+    cp_async_commit();
+  }
+  cp_async_wait<0>();
+  __syncthreads();
+
+  const bool has_bias = g.bias != nullptr;
+  const bool vec = (N % 8 == 0) && ((reinterpret_cast<uintptr_t>(g.out) & 15) == 0);
+  constexpr int RG = C::BM / 8;
+  constexpr int NTASK = NT * 8 * RG;
+  int acc[NT][4];
+#pragma unroll
+  for (int b = 0; b < NT; ++b)
+#pragma unroll
+    for (int c = 0; c < 4; ++c) acc[b][c] = 0;
+
+  for (int step = 0; step < total; ++step) {
+    cp_async_wait<STAGES - 2>();
+    __syncthreads();
+    {
+      const int nx = step + STAGES - 1;
+      if (nx < total) load_w(nx % STAGES, nx);
+      cp_async_commit();
+    }
+    const int st = step % nst;
+    const int chunk = st * KS + ks;
+    if (chunk < KC) {  // warp-uniform
+      const uint32_t As = ring + (step % STAGES) * R::RING + ks * C::A_SLICE;
+      mma_chunk_int<MODE, NT>(acc, As, act + chunk * R::B_CHUNK, rt * 16 + gq, gq, tq, C::ASTRIDE, C::BSTRIDE);
+    }
+    if (st == nst - 1) {  // this tile is complete: reduce the K slices, store, start the next tile
+      const int n0 = (t_begin + step / nst) * C::BM;
+      int* rk = red + ks * (NT * 8 * C::RS);
+      const int row = rt * 16 + gq;
+#pragma unroll
+      for (int j = 0; j < NT; ++j) {
+        const int tok = j * 8 + 2 * tq;
+        rk[tok * C::RS + row] = acc[j][0];
+        rk[(tok + 1) * C::RS + row] = acc[j][1];
+        rk[tok * C::RS + row + 8] = acc[j][2];
+        rk[(tok + 1) * C::RS + row + 8] = acc[j][3];
+        acc[j][0] = acc[j][1] = acc[j][2] = acc[j][3] = 0;
+      }
+      __syncthreads();
+      for (int task = tid; task < NTASK; task += THREADS) {
+        const int tok = task / RG, rg = task % RG;
+        int sum[8];
+#pragma unroll
+        for (int i = 0; i < 8; ++i) sum[i] = 0;
+#pragma unroll
+        for (int k2 = 0; k2 < KS; ++k2) {
+          const int* pp = red + k2 * (NT * 8 * C::RS) + tok * C::RS + rg * 8;
+#pragma unroll
+          for (int i = 0; i < 8; ++i) sum[i] += pp[i];
+        }
+        store_tile_row8<MODE>(g, tok, n0 + rg * 8, sum, has_bias, vec);
+      }
+      // `red` is written again only at the end of the next tile, after the __syncthreads that
+      // opens each of its steps: every thread has finished reading it by then
+    }
+  }
+  cp_async_wait<0>();
+}
+
+template <int MODE, int NT, int RT>
+cudaError_t launch_resident_t(const GemmArgs& g, int ctas, cudaStream_t stream, bool pdl) {
+  using R = RTr<MODE, NT, RT>;
+  auto kern = skinny_resident_kernel<MODE, NT, RT>;
+  const int smem = R::smem(g.K);
+  if (smem > kResidentSmemMax) return cudaErrorInvalidValue;
+  cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), kResidentSmemMax);
+  if (e != cudaSuccess) return e;
+  const int n_tiles = (g.N + R::BM - 1) / R::BM;
+  if (ctas <= 0) {
+    int dev = 0, sms = 0, per_sm = 0;
+    cudaGetDevice(&dev);
+    cudaDeviceGetAttribute(&sms, cudaDevAttrMultiProcessorCount, dev);
+    if (cudaOccupancyMaxActiveBlocksPerMultiprocessor(&per_sm, kern, THREADS, smem) != cudaSuccess || per_sm < 1) {
+      cudaGetLastError();
+      per_sm = 1;
+    }
+    ctas = sms * per_sm;
+  }
+  ctas = ctas < n_tiles ? ctas : n_tiles;
+  cudaLaunchAttribute attr[1];
+  const cudaLaunchConfig_t cfg = launch_config(dim3(ctas, 1, 1), dim3(THREADS, 1, 1), smem, stream, pdl, attr);
+  return cudaLaunchKernelEx(&cfg, kern, g);
+}
+
 template <int MODE, typename T16, int NT, int RT>
 cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
   using C = Tr<MODE, NT, RT>;
@@ -413,6 +594,18 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
   return cudaErrorInvalidValue;
 }
 
+template <int MODE>
+cudaError_t launch_resident_mode(const GemmArgs& g, SkinnyCfg c, cudaStream_t st, bool pdl) {
+  if (g.K % 32 != 0 || g.M > c.nt * 8) return cudaErrorInvalidValue;
+  switch (c.nt * 10 + c.wr) {
+    case 22: return launch_resident_t<MODE, 2, 2>(g, c.split, st, pdl);
+    case 42: return launch_resident_t<MODE, 4, 2>(g, c.split, st, pdl);
+    case 82: return launch_resident_t<MODE, 8, 2>(g, c.split, st, pdl);
+    case 84: return launch_resident_t<MODE, 8, 4>(g, c.split, st, pdl);
+    default: return cudaErrorInvalidValue;
+  }
+}
+
 }  // namespace
 
 size_t skinny_workspace_words(int M, int N, SkinnyCfg c) {
@@ -432,6 +625,27 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
   if (wbits == 8) return launch_mode<W8A8, __nv_bfloat16>(g, cfg, ws, ctr, stream, pdl);
   if (wbits == 4) return s4 ? launch_mode<W4A4_S4, __nv_bfloat16>(g, cfg, ws, ctr, stream, pdl)
                             : launch_mode<W4A4_S8, __nv_bfloat16>(g, cfg, ws, ctr, stream, pdl);
+  return cudaErrorInvalidValue;
+}
+
+bool skinny_resident_fits(int M, int K, SkinnyCfg c) {
+  if (M > c.nt * 8 || K % 32 != 0) return false;
+  int need = 0;
+  switch (c.nt * 10 + c.wr) {
+    case 22: need = RTr<W8A8, 2, 2>::smem(K); break;
+    case 42: need = RTr<W8A8, 4, 2>::smem(K); break;
+    case 82: need = RTr<W8A8, 8, 2>::smem(K); break;
+    case 84: need = RTr<W8A8, 8, 4>::smem(K); break;
+    default: return false;
+  }
+  return need <= kResidentSmemMax;  // W8A8 needs the most (int8 weight rows)
+}
+
+cudaError_t launch_skinny_resident(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, cudaStream_t stream, bool pdl) {
+  if (g.M == 0 || g.N == 0) return cudaSuccess;
+  if (wbits == 8) return launch_resident_mode<W8A8>(g, cfg, stream, pdl);
+  if (wbits == 4) return s4 ? launch_resident_mode<W4A4_S4>(g, cfg, stream, pdl)
+                            : launch_resident_mode<W4A4_S8>(g, cfg, stream, pdl);
   return cudaErrorInvalidValue;
 }
 

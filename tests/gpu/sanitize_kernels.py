@@ -25,6 +25,7 @@ for bits in (4, 8):
     b = torch.randn(N, device=dev)
     torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 1, 8, 4, 3, torch.bfloat16)      # small M, split 3
     torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 1, 2, 1, 1, torch.float32)       # token groups
+    torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 5, 8, 2, 3, torch.bfloat16)      # resident activations
     if bits == 4:
         torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 2, 4, 2, 2, torch.float16)   # sm_8x INT4-MMA path
     if torch.cuda.get_device_capability() == (9, 0):

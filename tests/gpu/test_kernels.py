@@ -171,6 +171,32 @@ def test_skinny_paths(rng, bits, kind, nt, wr, split):
         _check_linear(y, a, delta, w, s, b, torch.float32)
 
 
+@pytest.mark.parametrize("bits,s4", [(4, False), (4, True), (8, False)])
+@pytest.mark.parametrize("nt,wr", [(2, 2), (4, 2), (8, 2), (8, 4)])
+@pytest.mark.parametrize("ctas", [0, 3, 1000])
+def test_skinny_resident_paths(rng, bits, s4, nt, wr, ctas):
+    """Kind 5: activations resident in shared memory, row tiles streamed by ctas CTAs (0: one
+    wave; 3: many tiles per CTA; 1000: more CTAs than tiles)."""
+    for m, k, n in [(nt * 8, 1280, 320), (nt * 8 - 3, 1056, 200), (1, 2048, 1000), (nt * 8, 96, 40)]:
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+        kind = 5
+        if s4:  # the native s4 MMA path of sm_8x (a slow software path on sm_90, still exact)
+            y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), b.to(DEV), bits, 6, nt, wr,
+                                        ctas, torch.float32)
+        else:
+            y = _cfg(a, delta, wq, s, b, bits, kind, nt, wr, ctas)
+        _check_linear(y, a, delta, w, s, b, torch.float32)
+
+
+def test_skinny_resident_refuses_what_does_not_fit(rng):
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 64, 16384, 64, 8)
+    with pytest.raises(RuntimeError, match="resident-activation"):
+        _cfg(a, delta, wq, s, b, 8, 5, 8, 2, 0)
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 40, 1024, 64, 4)
+    with pytest.raises(RuntimeError, match="resident-activation"):
+        _cfg(a, delta, wq, s, b, 4, 5, 4, 2, 0)  # 40 tokens > 32
+
+
 @pytest.mark.parametrize("bits", [4, 8])
 @pytest.mark.parametrize("wgm,wgn,bn", [(2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)])
 def test_wgmma_paths(rng, bits, wgm, wgn, bn):
