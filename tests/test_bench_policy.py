@@ -37,7 +37,8 @@ def _expected_calls(policy, steps) -> dict:
     if policy == "pi05":
         return {"model.embed_prefix": 1, "model.paligemma_with_expert.paligemma.model.language_model.forward": 1,
                 "model.denoise_step": steps}
-    return {"backbone.forward": 1, "action_head.vl_self_attention.forward": 1, "action_head.model.forward": steps}
+    return {"backbone.forward": 1, "action_head.vl_self_attention.forward": 1,
+            "action_head.get_action_with_features": 1}
 
 
 def test_kernel_categories():
@@ -158,7 +159,7 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
     assert saved["policy"] == policy and saved["commit"] is not None
     assert saved["arms"]["eager_bf16"]["components"] == arms["eager_bf16"]["components"]
     text = table(res)
-    steps_cell = f"x{expected['model.denoise_step' if policy == 'pi05' else 'action_head.model.forward']:<5d}"
+    steps_cell = f"x{expected['model.denoise_step' if policy == 'pi05' else 'action_head.get_action_with_features']:<5d}"
     assert "components: ms per observation" in text and steps_cell in text
 
 
@@ -193,18 +194,45 @@ def test_profiling_failure_keeps_timing(monkeypatch):
 
 
 def test_groot_latency_prepare_keeps_actions_and_skips_the_cache():
-    """GR00T's latency preparation (every arm) turns off the backbone's unused key/value cache:
-    the actions are bit-identical and the language model is no longer asked to fill a cache."""
+    """GR00T's latency preparation (every arm) turns off the backbone's unused key/value cache and
+    computes the DiT's cross-attention K/V of vl_embeds once per observation: the actions are
+    bit-identical, the language model is not asked to fill a cache, and each cross-attention
+    K/V projection computes once per observation instead of once per denoising step."""
     from fq.policies.build import make_noise, sample_actions
     adapter, model = _tiny("groot_n17")
     obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
     lm = model.backbone.model.model.language_model
     seen = []
     hook = lm.register_forward_pre_hook(lambda m, a, kw: seen.append(kw.get("use_cache")), with_kwargs=True)
+    cross = [m for m in model.action_head.model.modules() if getattr(m, "is_cross_attention", False)]
+    assert cross
+    computed = []
+    for attn in cross:  # count the real computations under the memo: the linear's own F.linear
+        inner = attn.to_k.forward
+        attn.to_k.forward = lambda x, inner=inner: computed.append(1) or inner(x)
     ref = sample_actions(model, obs, noise)
-    assert "use_cache=False" in adapter.latency_prepare(model)
+    steps = _steps(model)
+    assert len(computed) == steps * len(cross)
+    note = adapter.latency_prepare(model)
+    assert "use_cache=False" in note and f"{2 * len(cross)} cross-attention" in note
+    computed.clear()
     out = sample_actions(model, obs, noise)
+    assert len(computed) == len(cross)           # once per observation
+    out2 = sample_actions(model, adapter.latency_observation(model, 3), noise)
+    assert len(computed) == 2 * len(cross)       # a new observation computes afresh
     hook.remove()
-    assert torch.equal(out, ref)
+    assert torch.equal(out, ref) and not torch.equal(out2, ref)
     assert lm.config.use_cache is False
     assert seen and seen[-1] in (None, False)
+
+
+def test_memo_is_bypassed_while_compiling():
+    from fq.memo import memoize_same_input
+    lin = torch.nn.Linear(8, 4)
+    memoize_same_input(lin)
+    x = torch.randn(3, 8)
+    assert lin(x) is lin(x)                      # eager: the same output object comes back
+    x.mul_(2)
+    assert torch.allclose(lin(x), torch.nn.functional.linear(x, lin.weight, lin.bias))  # in-place update: recomputed
+    f = torch.compile(lambda t: lin(t) + lin(t), backend="eager", fullgraph=True)
+    torch.testing.assert_close(f(x), 2 * torch.nn.functional.linear(x, lin.weight, lin.bias))

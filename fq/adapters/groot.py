@@ -146,22 +146,34 @@ class GrootN17Adapter(VLAAdapter):
 
     # The latency protocol (fq.bench policy): what a compiled engine compiles, and the LIBERO
     # camera setup (agent view + wrist, at the processor's image size).
+    # The action head's whole denoising loop is one graph (traced without breaks), so the
+    # cross-attention keys/values of vl_embeds, identical in every step, are computed once per
+    # observation (fq.compile_passes merges them); the eager arm gets the same through
+    # latency_prepare's memo.
     compile_targets = (("backbone", "forward"), ("action_head.vl_self_attention", "forward"),
-                       ("action_head.model", "forward"))
+                       ("action_head", "get_action_with_features"))
 
     def latency_observation(self, model, seed: int = 0) -> dict:
         from ..policies.build import make_observation
         return make_observation(model, batch=1, seed=seed, n_images=2)
 
     def latency_prepare(self, model) -> str:
-        """Same for every arm of the latency protocol: the backbone is called once per observation
-        and its key/value cache is never read, so it is not filled (outputs are unchanged; a filled
-        cache also makes torch.compile re-specialise the attention once per layer)."""
+        """Same for every arm of the latency protocol (run after quantization), outputs unchanged:
+        the backbone's key/value cache, never read, is not filled (a filled cache also makes
+        torch.compile re-specialise the attention once per layer); the DiT's cross-attention key
+        and value projections of vl_embeds run once per observation, not once per step."""
+        from ..memo import memoize_same_input
+        n = 0
+        for name, mod in model.action_head.model.named_modules():
+            if getattr(mod, "is_cross_attention", False):
+                for proj in (mod.to_k, mod.to_v):
+                    memoize_same_input(proj)
+                    n += 1
         vlm = model.backbone.model
         cfgs = (getattr(vlm, "config", None), getattr(getattr(vlm, "config", None), "text_config", None),
                 getattr(model.get_submodule(LANGUAGE), "config", None))
         for cfg in cfgs:
             if cfg is not None and hasattr(cfg, "use_cache"):
                 cfg.use_cache = False
-        return "backbone use_cache=False"
+        return f"backbone use_cache=False; {n} cross-attention K/V projections once per observation"
 

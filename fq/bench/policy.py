@@ -305,8 +305,6 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             torch.manual_seed(seed)
             loaded = _load(adapter, size, device, dtype, seed)
             model = loaded.model
-            if hasattr(adapter, "latency_prepare"):  # identical in every arm
-                rec["prepared"] = adapter.latency_prepare(model)
             obs = (adapter.latency_observation(model, seed + 1) if hasattr(adapter, "latency_observation")
                    else make_observation(model, batch=proto["batch"], seed=seed + 1))
             rec["observation"] = {k: list(v.shape) for k, v in obs.items()}
@@ -332,6 +330,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 out = sample_actions(model, obs, noise).float()
                 rel = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
                 rec["gate"] = {"rel_l2": rel, "max_abs": float((out - ref).abs().max()), "pass": rel < 2e-2}
+            if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
+                rec["prepared"] = adapter.latency_prepare(model)
             if arm != "eager_bf16" and compile_mode != "none":
                 compile_model(model, targets, compile_mode, compile_backend)
                 rec["compile_mode"] = compile_mode
