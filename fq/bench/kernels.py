@@ -200,6 +200,7 @@ def run_sweep(shapes, ms, log=print):
                     cfgs.append((3, wgm, wgn, bn))
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
+                    cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (W8: same as 3)
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 for kind, p0, p1, p2 in cfgs:

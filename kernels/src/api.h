@@ -58,7 +58,9 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
 // ring of 128-byte-swizzled stages, mbarrier handshakes) + wgmma consumers, tokens as the MMA's
 // M side. CTA tile: 64 * wgm tokens x bn * wgn weight rows (wgm * wgn consumer warpgroups).
 // Supported (wgm, wgn, bn): (2,1,256) (2,1,128) (1,2,128) (1,2,64) (1,1,128) (1,1,64).
-struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; };  // cm: CTAs per cluster along M (1 or 2)
+// cm: CTAs per cluster along M (1 or 2); unpackers: INT4 unpacked by warps of the producer
+// warpgroup (version 4) instead of by the consumers (version 3); clusters always use them.
+struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; };
 cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, cudaStream_t stream, bool pdl);
 bool wgmma_compiled();  // true when the binary holds sm_90a code
 

@@ -104,7 +104,9 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // Kernel choice. kind: 0 auto, 1 small-M kernel (s8 MMA for INT4), 2 small-M kernel with the
 // native s4 MMA, 3 wgmma (sm_90a), 4 wgmma with 2-CTA clusters sharing the weight tile (multicast),
 // 5 small-M kernel with the activations resident in shared memory (p2: CTAs, 0 = one wave), 6 the
-// same with the native s4 MMA (tests of the sm_8x path). p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
+// same with the native s4 MMA (tests of the sm_8x path).
+// 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Kinds 4, 5 and 7 are not
+// chosen by auto dispatch until measured on a GPU (docs/kernels.md). p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
 // Tuned on the H100 sweep (docs/kernels.md): 32-row CTAs (wr = 2) beat 16-row ones at every M
 // (half the activation re-reads from L2); split-K across CTAs pays only for long K or few tiles.
 fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, bool w4a16) {
@@ -271,13 +273,14 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     TORCH_CHECK(fqk::skinny_resident_fits(g.M, g.K, c), name, ": the resident-activation kernel takes M <= ",
                 c.nt * 8, " and K with its codes in shared memory (M=", M, ", K=", Kp, ", nt=", c.nt, ", wr=", c.wr, ")");
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
-  } else if (kind == 3 || kind == 4) {
+  } else if (kind == 3 || kind == 4 || kind == 7) {
     TORCH_CHECK(wgmma_ok(codes), name, ": the wgmma kernel needs an sm_90 device and an sm_90 build");
     fqk::WgmmaCfg c = wgmma_auto(M, N, sms);
     if (p0 > 0) c.wgm = static_cast<int>(p0);
     if (p1 > 0) c.wgn = static_cast<int>(p1);
     if (p2 > 0) c.bn = static_cast<int>(p2);
     c.cm = kind == 4 ? 2 : 1;
+    c.unpackers = kind == 7;
     check_cuda(fqk::launch_wgmma(g, wb, c, stream, pdl), name);
   } else {
     TORCH_CHECK(false, name, ": unknown kernel kind ", kind);

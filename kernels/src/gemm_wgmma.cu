@@ -124,7 +124,7 @@ FQ_DEV uint64_t desc_sw128(uint32_t saddr) {
 }
 FQ_DEV uint32_t swz(int r, int c) { return static_cast<uint32_t>(r * 128 + ((c ^ (r & 7)) << 4)); }
 
-template <int WBITS, int WGM, int WGN, int BN, int CM>
+template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
 struct WTr {
   static_assert(CM == 1 || CM == 2, "cluster size along M");
   static constexpr int NC = WGM * WGN;                // consumer warpgroups
@@ -139,7 +139,9 @@ struct WTr {
   static constexpr int STAGE = A_BYTES + W_BYTES;
   static constexpr int WUN_BYTES = (WBITS == 4) ? BNT * 128 : 0;
   static constexpr int UST = (WBITS == 4) ? 2 : 0;    // unpacked int8 weight tiles in the ring
-  static constexpr int UNPACKERS = (WBITS == 4) ? 96 : 0;  // warps 1..3 of warpgroup 0
+  // U = 1: warps 1..3 of warpgroup 0 unpack INT4 (version 4); U = 0: the consumers do (version 3)
+  static constexpr bool PU = (WBITS == 4) && U == 1;
+  static constexpr int UNPACKERS = PU ? 96 : 0;
   static constexpr int BUDGET = 200 * 1024;
   static constexpr int S0 = (BUDGET - UST * WUN_BYTES) / STAGE;
   static constexpr int STAGES = S0 > 6 ? 6 : (S0 < 2 ? 2 : S0);
@@ -148,11 +150,11 @@ struct WTr {
   static constexpr int SMEM = STAGES * STAGE + UST * WUN_BYTES + 1024 + BAR_BYTES;  // + alignment slack
 };
 
-template <int WBITS, int WGM, int WGN, int BN, int CM>
+template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
 __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
     wgmma_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW) {
 #if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
-  using C = WTr<WBITS, WGM, WGN, BN, CM>;
+  using C = WTr<WBITS, WGM, WGN, BN, CM, U>;
   constexpr int STAGES = C::STAGES;
   extern __shared__ uint8_t smem_raw[];
   const uint32_t base = (smem_u32(smem_raw) + 1023u) & ~1023u;
@@ -175,7 +177,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       // one arrival per consumer warp and per unpacker warp (INT4), from every CTA of the cluster
       mbar_init(bar_base + 8 * (STAGES + s), (4 * C::NC + C::UNPACKERS / 32) * CM);
     }
-    for (int u = 0; u < C::UST; ++u) {
+    for (int u = 0; C::PU && u < C::UST; ++u) {
       mbar_init(ufull_base + 8 * u, C::UNPACKERS);  // every unpacker thread, after its proxy fence
       mbar_init(uempty_base + 8 * u, 4 * C::NC);    // one arrival per consumer warp
     }
@@ -223,7 +225,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         load_w(slot, s);
         tma_load_2d(base + slot * C::STAGE, &tmA, s * 128, m0, bar_base + 8 * slot);
       }
-    } else if constexpr (WBITS == 4) {
+    } else if constexpr (C::PU) {
       // ---------------------------- unpackers (warps 1..3) -------------------------------------
       const int ut = tid - 32;  // 0 .. 95
       for (int s = 0; s < KC; ++s) {
@@ -262,10 +264,31 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       const int slot = s % STAGES;
       mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
       uint32_t wtile;
-      if constexpr (WBITS == 4) {
+      if constexpr (C::PU) {
         const int u = s % C::UST;
         mbar_wait(ufull_base + 8 * u, static_cast<uint32_t>((s / C::UST) & 1));
         wtile = wun_base + u * C::WUN_BYTES + cn * BN * 128;
+      } else if constexpr (WBITS == 4) {
+        // version 3: every consumer has retired the wgmmas of stage s-2, which read Wun[s & 1]
+        named_bar_sync(1, C::CTH);
+        const int ct = tid - 128;
+        const uint32_t src0 = base + slot * C::STAGE + C::A_BYTES;
+        const uint32_t dst0 = wun_base + (s & 1) * C::WUN_BYTES;
+#pragma unroll 2
+        for (int i = ct; i < C::BNT * 4; i += C::CTH) {
+          const int r = i >> 2, q = i & 3;
+          const uint4 v = lds128(src0 + r * 64 + q * 16);
+          uint32_t o[8];
+          unpack8_x16(v.x, o[0], o[1]);
+          unpack8_x16(v.y, o[2], o[3]);
+          unpack8_x16(v.z, o[4], o[5]);
+          unpack8_x16(v.w, o[6], o[7]);
+          sts128(dst0 + swz(r, 2 * q), o[0], o[1], o[2], o[3]);
+          sts128(dst0 + swz(r, 2 * q + 1), o[4], o[5], o[6], o[7]);
+        }
+        fence_proxy_async();  // generic stores -> read by wgmma (async proxy)
+        named_bar_sync(1, C::CTH);
+        wtile = dst0 + cn * BN * 128;
       } else {
         wtile = base + slot * C::STAGE + C::A_BYTES + cn * BN * 128;
       }
@@ -279,7 +302,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       wgmma_wait<1>();  // the wgmmas of stage s-1 have retired: release its slot
       if (s > 0 && lane == 0) {
         release_slot(bar_base + 8 * (STAGES + (s - 1) % STAGES));
-        if constexpr (WBITS == 4) mbar_arrive(uempty_base + 8 * ((s - 1) % C::UST));
+        if constexpr (C::PU) mbar_arrive(uempty_base + 8 * ((s - 1) % C::UST));
       }
     }
     wgmma_wait<0>();
@@ -359,10 +382,10 @@ bool make_map(CUtensorMap* map, const void* ptr, uint64_t row_bytes, uint64_t ro
             CU_TENSOR_MAP_L2_PROMOTION_L2_256B, CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE) == CUDA_SUCCESS;
 }
 
-template <int WBITS, int WGM, int WGN, int BN, int CM>
+template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
 cudaError_t launch_t(const GemmArgs& g, cudaStream_t stream, bool pdl) {
-  using C = WTr<WBITS, WGM, WGN, BN, CM>;
-  auto kern = wgmma_kernel<WBITS, WGM, WGN, BN, CM>;
+  using C = WTr<WBITS, WGM, WGN, BN, CM, U>;
+  auto kern = wgmma_kernel<WBITS, WGM, WGN, BN, CM, U>;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
   if (e != cudaSuccess) return e;
   CUtensorMap tmA, tmW;
@@ -385,21 +408,23 @@ cudaError_t launch_t(const GemmArgs& g, cudaStream_t stream, bool pdl) {
 }
 
 // Instantiated tiles (wgm, wgn, bn): six without a cluster, the three largest also with CM = 2.
-template <int WBITS>
-cudaError_t launch_bits(const GemmArgs& g, WgmmaCfg c, cudaStream_t st, bool pdl) {
+// INT4 weights: U = 0 (consumers unpack, version 3) or U = 1 (unpacker warps, version 4; clusters
+// always use it); int8 weights have nothing to unpack (U = 0).
+template <int WBITS, int U>
+cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, cudaStream_t st, bool pdl) {
   if (c.cm == 2) {
-    if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 2>(g, st, pdl);
-    if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 2>(g, st, pdl);
-    if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 2>(g, st, pdl);
+    if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 2, U>(g, st, pdl);
+    if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 2, U>(g, st, pdl);
+    if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 2, U>(g, st, pdl);
     return cudaErrorInvalidValue;
   }
   if (c.cm != 1) return cudaErrorInvalidValue;
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 1>(g, st, pdl);
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 1>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 1>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64, 1>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128, 1>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64, 1>(g, st, pdl);
+  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 1, U>(g, st, pdl);
+  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 1, U>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 1, U>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64, 1, U>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128, 1, U>(g, st, pdl);
+  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64, 1, U>(g, st, pdl);
   return cudaErrorInvalidValue;
 }
 
@@ -407,7 +432,7 @@ cudaError_t launch_bits(const GemmArgs& g, WgmmaCfg c, cudaStream_t st, bool pdl
 
 bool wgmma_compiled() {
   cudaFuncAttributes attr;
-  if (cudaFuncGetAttributes(&attr, wgmma_kernel<8, 1, 1, 64, 1>) != cudaSuccess) {
+  if (cudaFuncGetAttributes(&attr, wgmma_kernel<8, 1, 1, 64, 1, 0>) != cudaSuccess) {
     cudaGetLastError();
     return false;
   }
@@ -417,8 +442,11 @@ bool wgmma_compiled() {
 cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, cudaStream_t stream, bool pdl) {
   if (g.M == 0 || g.N == 0) return cudaSuccess;
   if (g.K % 32 != 0 || g.K <= 0) return cudaErrorInvalidValue;
-  if (wbits == 4) return launch_bits<4>(g, cfg, stream, pdl);
-  if (wbits == 8) return launch_bits<8>(g, cfg, stream, pdl);
+  if (wbits == 4) {
+    if (cfg.cm == 1 && !cfg.unpackers) return launch_tiles<4, 0>(g, cfg, stream, pdl);
+    return launch_tiles<4, 1>(g, cfg, stream, pdl);
+  }
+  if (wbits == 8) return launch_tiles<8, 0>(g, cfg, stream, pdl);
   return cudaErrorInvalidValue;
 }
 

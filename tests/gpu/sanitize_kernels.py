@@ -33,6 +33,7 @@ for bits in (4, 8):
         torch.ops.fq.linear_cfg(big[0], big[1], wq, s, b, bits, 3, 2, 1, 256, torch.bfloat16)  # wgmma
         torch.ops.fq.linear_cfg(big[0], big[1], wq, s, None, bits, 3, 1, 2, 64, torch.bfloat16)
         torch.ops.fq.linear_cfg(big[0], big[1], wq, s, b, bits, 4, 2, 1, 256, torch.bfloat16)  # 2-CTA clusters
+        torch.ops.fq.linear_cfg(big[0], big[1], wq, s, b, bits, 7, 2, 1, 256, torch.bfloat16)  # unpacker warps
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)

@@ -207,6 +207,8 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
         y = _cfg(a, delta, wq, s, b, bits, 3, wgm, wgn, bn)
         _check_linear(y, a, delta, w, s, b, torch.float32)
+        if bits == 4:  # kind 7: INT4 unpacked by the producer warpgroup's warps
+            _check_linear(_cfg(a, delta, wq, s, b, bits, 7, wgm, wgn, bn), a, delta, w, s, b, torch.float32)
 
 
 @pytest.mark.parametrize("bits", [4, 8])
