@@ -9,16 +9,16 @@ deterministic operator overload (no mutated or aliased arguments, no random tag)
 target and its (already merged) arguments. The prologue's inputs reach it through views that
 each consumer builds itself (``reshape(-1, d)``), so those are merged first, in the same sweep.
 
-:func:`install` chains it into ``torch._inductor.config.post_grad_custom_pre_pass``; importing
-:mod:`fq.qlinear` installs it. It changes no result: merged nodes compute the same value from the
-same inputs.
+:func:`install` chains it into ``torch._inductor.config.post_grad_custom_pre_pass``; every
+:class:`fq.qlinear.SitePrologue` installs it when built (Inductor is imported then, not before).
+It changes no result: merged nodes compute the same value from the same inputs.
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Any
 
 import torch
-from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
 
 
 def _pure(target: Any) -> bool:
@@ -75,26 +75,40 @@ def merge_identical_pure_calls(graph: torch.fx.Graph) -> int:
     return removed
 
 
-class MergeIdenticalPureCalls(CustomGraphPass):
-    """Inductor custom pass wrapper (with a uuid, so the FX graph cache stays on)."""
+@lru_cache(maxsize=1)
+def pass_class() -> type:
+    """The Inductor custom-pass class (defined on first use: importing Inductor costs about a second)."""
+    from torch._inductor.custom_graph_pass import CustomGraphPass, get_hash_for_files
 
-    def __init__(self, then=None):
-        self.then = then
+    class MergeIdenticalPureCalls(CustomGraphPass):
+        """Inductor custom pass wrapper (with a uuid, so the FX graph cache stays on)."""
 
-    def __call__(self, graph: torch.fx.Graph) -> None:
-        merge_identical_pure_calls(graph)
-        if self.then is not None:
-            self.then(graph)
+        def __init__(self, then=None):
+            self.then = then
 
-    def uuid(self) -> Any:
-        inner = self.then.uuid() if isinstance(self.then, CustomGraphPass) else (None if self.then is None else id(self.then))
-        return (get_hash_for_files((__file__,)), inner)
+        def __call__(self, graph: torch.fx.Graph) -> None:
+            merge_identical_pure_calls(graph)
+            if self.then is not None:
+                self.then(graph)
+
+        def uuid(self) -> Any:
+            inner = self.then.uuid() if isinstance(self.then, CustomGraphPass) else (
+                None if self.then is None else id(self.then))
+            return (get_hash_for_files((__file__,)), inner)
+
+    return MergeIdenticalPureCalls
+
+
+_installed = False
 
 
 def install() -> None:
     """Put the pass in front of any post-grad pre-pass already configured (idempotent)."""
-    from torch._inductor import config
-    current = config.post_grad_custom_pre_pass
-    if isinstance(current, MergeIdenticalPureCalls):
+    global _installed
+    if _installed:
         return
-    config.post_grad_custom_pre_pass = MergeIdenticalPureCalls(current)
+    from torch._inductor import config
+    cls = pass_class()
+    if not isinstance(config.post_grad_custom_pre_pass, cls):
+        config.post_grad_custom_pre_pass = cls(config.post_grad_custom_pre_pass)
+    _installed = True

@@ -18,6 +18,8 @@ def memoize_same_input(module: nn.Module) -> nn.Module:
     """Patch ``module.forward`` (one tensor argument) in place; idempotent; returns the module."""
     if getattr(module, "_fq_memo", False):
         return module
+    from .compile_passes import install
+    install()  # compiled graphs: the identical calls are merged there instead
     inner = module.forward
     state: dict = {"last": None}
 

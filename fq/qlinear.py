@@ -22,9 +22,6 @@ from .quant import pack_int4, qmax, quantize_activations, quantize_activations_s
 from .transforms import BlockHadamard, IdentityRotation, Transform
 from .compile_passes import install as _install_compile_pass
 
-# Compiled graphs: a site's prologue runs once for all its consumers (fq/compile_passes.py).
-_install_compile_pass()
-
 BACKENDS = ("auto", "reference", "kernel")
 
 
@@ -44,6 +41,7 @@ class SitePrologue(nn.Module):
         self.backend = backend
         self._cache: tuple | None = None
         self._decided: dict = {}
+        _install_compile_pass()  # compiled graphs: one prologue for all consumers (fq/compile_passes.py)
         for name in ("d_in", "d_out"):
             v = getattr(transform, name)
             self.register_buffer(name, None if v is None else v.detach().to(torch.float32).clone())

@@ -2,8 +2,10 @@
 graphs, and nothing else changes."""
 import torch
 
-import fq.qlinear  # noqa: F401  (installs the pass)
-from fq.compile_passes import MergeIdenticalPureCalls, merge_identical_pure_calls
+import fq.compile_passes as cp
+from fq.compile_passes import merge_identical_pure_calls
+
+cp.install()  # what every SitePrologue does when built
 
 CALLS = {"n": 0}
 
@@ -30,10 +32,13 @@ def _three_consumers(x, w1, w2, w3):
 
 def test_install_is_in_inductor_config_once():
     from torch._inductor import config
-    import fq.compile_passes as cp
-    assert isinstance(config.post_grad_custom_pre_pass, MergeIdenticalPureCalls)
+
+    from fq.qlinear import SitePrologue
+    from fq.transforms import Transform
+    assert isinstance(config.post_grad_custom_pre_pass, cp.pass_class())
     before = config.post_grad_custom_pre_pass
     cp.install()
+    SitePrologue("s", Transform.identity(), 4)
     assert config.post_grad_custom_pre_pass is before
 
 
