@@ -49,7 +49,7 @@ struct SkinnyCfg { int nt, wr, split, stages; };
 size_t skinny_workspace_words(int M, int N, SkinnyCfg c);
 size_t skinny_tiles(int M, int N, SkinnyCfg c);
 // Resident-activation small-M kernel (one token group, M <= 8 nt; cfg.split = CTAs, 0 = one wave).
-bool skinny_resident_fits(int M, int K, SkinnyCfg cfg);
+bool skinny_resident_fits(int M, int K, int wbits, SkinnyCfg cfg);
 cudaError_t launch_skinny_resident(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, cudaStream_t stream, bool pdl);
 cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, int* ws, int* ctr,
                           cudaStream_t stream, bool pdl);

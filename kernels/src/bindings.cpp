@@ -270,7 +270,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     if (p0 > 0) c.nt = static_cast<int>(p0);
     if (p1 > 0) c.wr = static_cast<int>(p1);
     c.split = static_cast<int>(p2);  // CTAs; 0: as many as fit in one wave
-    TORCH_CHECK(fqk::skinny_resident_fits(g.M, g.K, c), name, ": the resident-activation kernel takes M <= ",
+    TORCH_CHECK(fqk::skinny_resident_fits(g.M, g.K, wb, c), name, ": the resident-activation kernel takes M <= ",
                 c.nt * 8, " and K with its codes in shared memory (M=", M, ", K=", Kp, ", nt=", c.nt, ", wr=", c.wr, ")");
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
   } else if (kind == 3 || kind == 4 || kind == 7) {

@@ -392,7 +392,7 @@ struct RTr {
   using B = Tr<MODE, NT, RT>;
   static constexpr int KS = B::KS, BM = B::BM;
   static constexpr int RING = B::A_BYTES;                        // weight bytes per stage
-  static constexpr int STAGES = 6;
+  static constexpr int STAGES = B::WBITS == 8 ? 4 : 6;           // int8 rows are twice as long
   static constexpr int B_CHUNK = NT * 8 * B::BSTRIDE;            // one 128-channel chunk of tokens
   static constexpr int RED_BYTES = B::RED_BYTES;
   static int act_bytes(int K) { return ((K + BK - 1) / BK) * B_CHUNK; }
@@ -628,17 +628,21 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
   return cudaErrorInvalidValue;
 }
 
-bool skinny_resident_fits(int M, int K, SkinnyCfg c) {
-  if (M > c.nt * 8 || K % 32 != 0) return false;
-  int need = 0;
+template <int MODE>
+int resident_smem(int K, SkinnyCfg c) {
   switch (c.nt * 10 + c.wr) {
-    case 22: need = RTr<W8A8, 2, 2>::smem(K); break;
-    case 42: need = RTr<W8A8, 4, 2>::smem(K); break;
-    case 82: need = RTr<W8A8, 8, 2>::smem(K); break;
-    case 84: need = RTr<W8A8, 8, 4>::smem(K); break;
-    default: return false;
+    case 22: return RTr<MODE, 2, 2>::smem(K);
+    case 42: return RTr<MODE, 4, 2>::smem(K);
+    case 82: return RTr<MODE, 8, 2>::smem(K);
+    case 84: return RTr<MODE, 8, 4>::smem(K);
+    default: return -1;
   }
-  return need <= kResidentSmemMax;  // W8A8 needs the most (int8 weight rows)
+}
+
+bool skinny_resident_fits(int M, int K, int wbits, SkinnyCfg c) {
+  if (M > c.nt * 8 || K % 32 != 0) return false;
+  const int need = wbits == 8 ? resident_smem<W8A8>(K, c) : resident_smem<W4A4_S8>(K, c);
+  return need > 0 && need <= kResidentSmemMax;
 }
 
 cudaError_t launch_skinny_resident(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, cudaStream_t stream, bool pdl) {

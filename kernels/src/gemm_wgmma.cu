@@ -200,7 +200,10 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
 
   if (wg == 0) {
     // ------------------------------- producer ----------------------------------------------------
-    if constexpr (C::NC == 2) setmaxnreg_dec<40>();
+    // Version 4's unpacker warps do real work: they keep the launch's register budget (168, which
+    // the consumers also fit in without spills). Under a 40-register cap these variants failed on
+    // the H100 (unspecified launch failure, 2026-12-14); the cap is the suspected cause (unverified).
+    if constexpr (C::NC == 2 && !C::PU) setmaxnreg_dec<40>();
     if (tid == 0) {
       tma_prefetch_desc(&tmA);
       tma_prefetch_desc(&tmW);
@@ -253,7 +256,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
     }
   } else {
     // ------------------------------- consumers ---------------------------------------------------
-    if constexpr (C::NC == 2) setmaxnreg_inc<232>();
+    if constexpr (C::NC == 2 && !C::PU) setmaxnreg_inc<232>();
     const int c = wg - 1;
     const int cm = c % WGM, cn = c / WGM;
     const int lane = tid & 31, warp_in_wg = (tid >> 5) & 3;

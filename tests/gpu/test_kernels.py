@@ -177,7 +177,9 @@ def test_skinny_paths(rng, bits, kind, nt, wr, split):
 def test_skinny_resident_paths(rng, bits, s4, nt, wr, ctas):
     """Kind 5: activations resident in shared memory, row tiles streamed by ctas CTAs (0: one
     wave; 3: many tiles per CTA; 1000: more CTAs than tiles)."""
-    for m, k, n in [(nt * 8, 1280, 320), (nt * 8 - 3, 1056, 200), (1, 2048, 1000), (nt * 8, 96, 40)]:
+    # K within what the kernel keeps resident for every mode (the W8A8 bound is the tightest)
+    for m, k, n in [(nt * 8, 1280, 320), (nt * 8 - 3, 1056, 200), (1, 2048 if nt < 8 else 1024, 1000),
+                    (nt * 8, 96, 40)]:
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
         kind = 5
         if s4:  # the native s4 MMA path of sm_8x (a slow software path on sm_90, still exact)
