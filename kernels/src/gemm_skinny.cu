@@ -62,6 +62,52 @@ struct Tr {
   static_assert(A_PIECES % THREADS == 0 && B_PIECES % THREADS == 0, "piece counts");
 };
 
+// The weight slices of one stage into a ring slot: KS chunks (chunk0 .. chunk0 + KS - 1, those
+// at or past chunk_end zero-filled) of the BM rows from n0, in the [ks][row][ASTRIDE] layout.
+template <typename C>
+FQ_DEV void load_weight_slices(uint32_t dst0, const uint8_t* W, size_t wrow, int n0, int chunk0, int chunk_end,
+                               int N, int K, int tid) {
+#pragma unroll
+  for (int i0 = 0; i0 < C::A_PIECES; i0 += THREADS) {
+    const int i = i0 + tid;
+    const int p = i % C::AP, kk = (i / C::AP) % C::KS, r = i / (C::AP * C::KS);
+    const int chunk = chunk0 + kk;
+    const int n = n0 + r;
+    const int kch = chunk * BK + p * (C::WBITS == 4 ? 32 : 16);
+    const bool ok = (chunk < chunk_end) && (n < N) && (kch < K);
+    const uint8_t* src = ok ? W + n * wrow + static_cast<size_t>(chunk) * C::AROW + p * 16 : W;
+    cp_async16(dst0 + kk * C::A_SLICE + r * C::ASTRIDE + p * 16, src, ok);
+  }
+}
+
+// A warp's partial tile (its K slice `ks`, row tile `rt`) -> shared memory [ks][token][row].
+template <typename C, int NT, typename Acc>
+FQ_DEV void write_partials(Acc* red, const Acc (&acc)[NT][4], int ks, int rt, int gq, int tq) {
+  Acc* rk = red + ks * (NT * 8 * C::RS);
+  const int row = rt * 16 + gq;
+#pragma unroll
+  for (int j = 0; j < NT; ++j) {
+    const int tok = j * 8 + 2 * tq;
+    rk[tok * C::RS + row] = acc[j][0];
+    rk[(tok + 1) * C::RS + row] = acc[j][1];
+    rk[tok * C::RS + row + 8] = acc[j][2];
+    rk[(tok + 1) * C::RS + row + 8] = acc[j][3];
+  }
+}
+
+// Sum over the K slices of 8 consecutive rows (row group rg) of token tok.
+template <typename C, int NT, typename Acc>
+FQ_DEV void sum_partials(const Acc* red, int tok, int rg, Acc (&sum)[8]) {
+#pragma unroll
+  for (int i = 0; i < 8; ++i) sum[i] = 0;
+#pragma unroll
+  for (int k2 = 0; k2 < C::KS; ++k2) {
+    const Acc* p = red + k2 * (NT * 8 * C::RS) + tok * C::RS + rg * 8;
+#pragma unroll
+    for (int i = 0; i < 8; ++i) sum[i] += p[i];
+  }
+}
+
 // Epilogue of 8 consecutive output channels n .. n+7 of token m (eq. integer / W4A16).
 template <int MODE, typename Acc>
 FQ_DEV void store_tile_row8(const GemmArgs& g, int m, int n, const Acc (&sum)[8], bool has_bias, bool vec) {
@@ -181,19 +227,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
   const uint32_t sbase = smem_u32(smem);
 
   auto load_A = [&](int slot, int st) {
-    const uint32_t dst0 = sbase + slot * C::STAGE_BYTES;
-#pragma unroll
-    for (int i0 = 0; i0 < C::A_PIECES; i0 += THREADS) {
-      const int i = i0 + tid;
-      const int p = i % C::AP, kk = (i / C::AP) % KS, r = i / (C::AP * KS);
-      const int cl = st * KS + kk;  // chunk index relative to c_begin
-      const int chunk = c_begin + cl;
-      const int n = n0 + r;
-      const int kch = chunk * BK + p * (C::WBITS == 4 ? 32 : 16);
-      const bool ok = (cl < nchunks) && (n < N) && (kch < K);
-      const uint8_t* src = ok ? W + n * wrow + static_cast<size_t>(chunk) * C::AROW + p * 16 : W;
-      cp_async16(dst0 + kk * C::A_SLICE + r * C::ASTRIDE + p * 16, src, ok);
-    }
+    load_weight_slices<C>(sbase + slot * C::STAGE_BYTES, W, wrow, n0, c_begin + st * KS, c_begin + nchunks, N, K, tid);
   };
   auto load_B = [&](int slot, int st) {
     const uint32_t dst0 = sbase + slot * C::STAGE_BYTES + C::A_BYTES;
@@ -294,18 +328,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
   cp_async_wait<0>();
   __syncthreads();
   Acc* red = reinterpret_cast<Acc*>(smem);
-  {
-    Acc* rk = red + ks * (NT * 8 * C::RS);
-    const int row = rt * 16 + gq;
-#pragma unroll
-    for (int j = 0; j < NT; ++j) {
-      const int tok = j * 8 + 2 * tq;
-      rk[tok * C::RS + row] = acc[j][0];
-      rk[(tok + 1) * C::RS + row] = acc[j][1];
-      rk[tok * C::RS + row + 8] = acc[j][2];
-      rk[(tok + 1) * C::RS + row + 8] = acc[j][3];
-    }
-  }
+  write_partials<C, NT>(red, acc, ks, rt, gq, tq);
   __syncthreads();
 
   constexpr int RG = C::BM / 8;
@@ -321,14 +344,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     for (int task = tid; task < NTASK; task += THREADS) {
       const int tok = task / RG, rg = task % RG;
       Acc sum[8];
-#pragma unroll
-      for (int i = 0; i < 8; ++i) sum[i] = 0;
-#pragma unroll
-      for (int k2 = 0; k2 < KS; ++k2) {
-        const Acc* p = red + k2 * (NT * 8 * C::RS) + tok * C::RS + rg * 8;
-#pragma unroll
-        for (int i = 0; i < 8; ++i) sum[i] += p[i];
-      }
+      sum_partials<C, NT>(red, tok, rg, sum);
       epilogue(tok, rg, sum);
     }
     return;
@@ -340,14 +356,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
   for (int task = tid; task < NTASK; task += THREADS) {
     const int tok = task / RG, rg = task % RG;
     Acc sum[8];
-#pragma unroll
-    for (int i = 0; i < 8; ++i) sum[i] = 0;
-#pragma unroll
-    for (int k2 = 0; k2 < KS; ++k2) {
-      const Acc* p = red + k2 * (NT * 8 * C::RS) + tok * C::RS + rg * 8;
-#pragma unroll
-      for (int i = 0; i < 8; ++i) sum[i] += p[i];
-    }
+    sum_partials<C, NT>(red, tok, rg, sum);
     int u[8];
 #pragma unroll
     for (int i = 0; i < 8; ++i) u[i] = *reinterpret_cast<const int*>(&sum[i]);  // float partials travel as bits
@@ -425,19 +434,7 @@ __global__ void __launch_bounds__(THREADS, 1) skinny_resident_kernel(GemmArgs g)
 
   auto load_w = [&](int slot, int step) {  // the weight slices of one (tile, stage) step
     const int tile = t_begin + step / nst, st = step % nst;
-    const int n0 = tile * C::BM;
-    const uint32_t dst0 = ring + slot * R::RING;
-#pragma unroll
-    for (int i0 = 0; i0 < C::A_PIECES; i0 += THREADS) {
-      const int i = i0 + tid;
-      const int p = i % C::AP, kk = (i / C::AP) % KS, r = i / (C::AP * KS);
-      const int chunk = st * KS + kk;
-      const int n = n0 + r;
-      const int kch = chunk * BK + p * (C::WBITS == 4 ? 32 : 16);
-      const bool ok = (chunk < KC) && (n < N) && (kch < K);
-      const uint8_t* src = ok ? W + n * wrow + static_cast<size_t>(chunk) * C::AROW + p * 16 : W;
-      cp_async16(dst0 + kk * C::A_SLICE + r * C::ASTRIDE + p * 16, src, ok);
-    }
+    load_weight_slices<C>(ring + slot * R::RING, W, wrow, tile * C::BM, st * KS, KC, N, K, tid);
   };
 
   pdl_trigger();
@@ -487,29 +484,14 @@ __global__ void __launch_bounds__(THREADS, 1) skinny_resident_kernel(GemmArgs g)
     }
     if (st == nst - 1) {  // this tile is complete: reduce the K slices, store, start the next tile
       const int n0 = (t_begin + step / nst) * C::BM;
-      int* rk = red + ks * (NT * 8 * C::RS);
-      const int row = rt * 16 + gq;
+      write_partials<C, NT>(red, acc, ks, rt, gq, tq);
 #pragma unroll
-      for (int j = 0; j < NT; ++j) {
-        const int tok = j * 8 + 2 * tq;
-        rk[tok * C::RS + row] = acc[j][0];
-        rk[(tok + 1) * C::RS + row] = acc[j][1];
-        rk[tok * C::RS + row + 8] = acc[j][2];
-        rk[(tok + 1) * C::RS + row + 8] = acc[j][3];
-        acc[j][0] = acc[j][1] = acc[j][2] = acc[j][3] = 0;
-      }
+      for (int j = 0; j < NT; ++j) acc[j][0] = acc[j][1] = acc[j][2] = acc[j][3] = 0;
       __syncthreads();
       for (int task = tid; task < NTASK; task += THREADS) {
         const int tok = task / RG, rg = task % RG;
         int sum[8];
-#pragma unroll
-        for (int i = 0; i < 8; ++i) sum[i] = 0;
-#pragma unroll
-        for (int k2 = 0; k2 < KS; ++k2) {
-          const int* pp = red + k2 * (NT * 8 * C::RS) + tok * C::RS + rg * 8;
-#pragma unroll
-          for (int i = 0; i < 8; ++i) sum[i] += pp[i];
-        }
+        sum_partials<C, NT>(red, tok, rg, sum);
         store_tile_row8<MODE>(g, tok, n0 + rg * 8, sum, has_bias, vec);
       }
       // `red` is written again only at the end of the next tile, after the __syncthreads that

@@ -124,6 +124,23 @@ FQ_DEV uint64_t desc_sw128(uint32_t saddr) {
 }
 FQ_DEV uint32_t swz(int r, int c) { return static_cast<uint32_t>(r * 128 + ((c ^ (r & 7)) << 4)); }
 
+// Packed INT4 weight rows (64 bytes per 128 channels) -> the int8 tile wgmma reads (16 * code per
+// byte, 128-byte swizzle); 16-byte pieces first, first + step, ... shared by the calling threads.
+FQ_DEV void unpack_int4_tile(uint32_t src0, uint32_t dst0, int first, int rows, int step) {
+#pragma unroll 2
+  for (int i = first; i < rows * 4; i += step) {
+    const int r = i >> 2, q = i & 3;
+    const uint4 v = lds128(src0 + r * 64 + q * 16);
+    uint32_t o[8];
+    unpack8_x16(v.x, o[0], o[1]);
+    unpack8_x16(v.y, o[2], o[3]);
+    unpack8_x16(v.z, o[4], o[5]);
+    unpack8_x16(v.w, o[6], o[7]);
+    sts128(dst0 + swz(r, 2 * q), o[0], o[1], o[2], o[3]);
+    sts128(dst0 + swz(r, 2 * q + 1), o[4], o[5], o[6], o[7]);
+  }
+}
+
 template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
 struct WTr {
   static_assert(CM == 1 || CM == 2, "cluster size along M");
@@ -237,17 +254,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         if (s >= C::UST) mbar_wait(uempty_base + 8 * u, static_cast<uint32_t>((s / C::UST - 1) & 1));
         const uint32_t src0 = base + slot * C::STAGE + C::A_BYTES;
         const uint32_t dst0 = wun_base + u * C::WUN_BYTES;
-        for (int i = ut; i < C::BNT * 4; i += C::UNPACKERS) {
-          const int r = i >> 2, q = i & 3;
-          const uint4 v = lds128(src0 + r * 64 + q * 16);
-          uint32_t o[8];
-          unpack8_x16(v.x, o[0], o[1]);
-          unpack8_x16(v.y, o[2], o[3]);
-          unpack8_x16(v.z, o[4], o[5]);
-          unpack8_x16(v.w, o[6], o[7]);
-          sts128(dst0 + swz(r, 2 * q), o[0], o[1], o[2], o[3]);
-          sts128(dst0 + swz(r, 2 * q + 1), o[4], o[5], o[6], o[7]);
-        }
+        unpack_int4_tile(src0, dst0, ut, C::BNT, C::UNPACKERS);
         fence_proxy_async();  // generic stores -> read by wgmma (async proxy)
         mbar_arrive(ufull_base + 8 * u);
         __syncwarp();  // every lane's packed loads have returned: the slot may refill
@@ -277,18 +284,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         const int ct = tid - 128;
         const uint32_t src0 = base + slot * C::STAGE + C::A_BYTES;
         const uint32_t dst0 = wun_base + (s & 1) * C::WUN_BYTES;
-#pragma unroll 2
-        for (int i = ct; i < C::BNT * 4; i += C::CTH) {
-          const int r = i >> 2, q = i & 3;
-          const uint4 v = lds128(src0 + r * 64 + q * 16);
-          uint32_t o[8];
-          unpack8_x16(v.x, o[0], o[1]);
-          unpack8_x16(v.y, o[2], o[3]);
-          unpack8_x16(v.z, o[4], o[5]);
-          unpack8_x16(v.w, o[6], o[7]);
-          sts128(dst0 + swz(r, 2 * q), o[0], o[1], o[2], o[3]);
-          sts128(dst0 + swz(r, 2 * q + 1), o[4], o[5], o[6], o[7]);
-        }
+        unpack_int4_tile(src0, dst0, ct, C::BNT, C::CTH);
         fence_proxy_async();  // generic stores -> read by wgmma (async proxy)
         named_bar_sync(1, C::CTH);
         wtile = dst0 + cn * BN * 128;
