@@ -32,45 +32,13 @@ from fq.policies.runtime import PolicyDataError
 from fq.presets import load_preset
 from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
 
+from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
+
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = GROOT_TINY
 DIT_TOKENS = 1 + S.action_horizon          # state token + action chunk, per denoising step
 STEPS = 4                                  # num_inference_timesteps
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny models are overhead-bound: one OpenMP thread avoids spin-waiting on a shared 2-core box."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def adapter():
-    return GrootN17Adapter(calibration_count=N_CAL, heldout_count=N_HELD)
-
-
-@pytest.fixture(scope="module")
-def policy(adapter):
-    return adapter.load("tiny")
-
-
-@pytest.fixture(scope="module")
-def specs(adapter, policy):
-    return adapter.sites(policy)
-
-
-@pytest.fixture(scope="module")
-def stats(adapter, policy, specs):
-    return calibrate(policy.model, specs, adapter.run(policy), adapter.calibration_batches(policy, None),
-                     reservoir=RESERVOIR)
-
-
-@pytest.fixture(scope="module")
-def reference(adapter, policy):
-    return adapter.heldout_outputs(policy, None)
+ADAPTER = GrootN17Adapter
 
 
 def _outputs(adapter, policy, model):

@@ -30,44 +30,13 @@ from fq.policies import PI05_TINY, CheckpointLoadError, build_pi05, save_checkpo
 from fq.presets import load_preset
 from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
 
+from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
+
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = PI05_TINY
 STEPS = 10                                     # num_inference_steps
 PREFIX = len(S.cameras) * (S.image_size // S.patch_size) ** 2 + S.tokenizer_max_length
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def adapter():
-    return PI05Adapter(calibration_count=N_CAL, heldout_count=N_HELD)
-
-
-@pytest.fixture(scope="module")
-def policy(adapter):
-    return adapter.load("tiny")
-
-
-@pytest.fixture(scope="module")
-def specs(adapter, policy):
-    return adapter.sites(policy)
-
-
-@pytest.fixture(scope="module")
-def stats(adapter, policy, specs):
-    return calibrate(policy.model, specs, adapter.run(policy), adapter.calibration_batches(policy, None),
-                     reservoir=RESERVOIR)
-
-
-@pytest.fixture(scope="module")
-def reference(adapter, policy):
-    return adapter.heldout_outputs(policy, None)
+ADAPTER = PI05Adapter
 
 
 def _outputs(adapter, policy, model, source=None):
