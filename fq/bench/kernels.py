@@ -171,8 +171,9 @@ def run_shapes(shapes, ms, bw, rate, pdl_ab=False, log=print):
     return rows
 
 
-def run_sweep(shapes, ms, log=print):
-    """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics)."""
+def run_sweep(shapes, ms, log=print, skip_kinds=()):
+    """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
+    ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run)."""
     from fq.quant import pack_int4
     out = []
     cc = torch.cuda.get_device_capability()
@@ -192,15 +193,16 @@ def run_sweep(shapes, ms, log=print):
                     for split in (1, 2, 4, 8):
                         if split <= (K + 127) // 128:
                             cfgs.append((1, nt, wr, split))
-                for wr in (2, 4) if nt == 8 else (2,):  # resident activations, one wave or half a wave
-                    if K * nt * 8 <= 160 * 1024:
-                        cfgs += [(5, nt, wr, 0), (5, nt, wr, 66)]
+                for wr in (2, 4) if nt == 8 else (2,):  # resident activations (5; 8: deep ring), one
+                    for kind in (5, 8):                    # wave or half a wave; refused if they do not fit
+                        cfgs += [(kind, nt, wr, 0), (kind, nt, wr, 66)]
             if M >= 64 and cc == (9, 0):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)):
                     cfgs.append((3, wgm, wgn, bn))
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
                     cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (W8: same as 3)
+            cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 for kind, p0, p1, p2 in cfgs:
@@ -333,6 +335,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", action="store_true", help="also time explicit kernel configurations")
     ap.add_argument("--pdl-ab", action="store_true", help="also time W4A4/W8A8 with programmatic dependent launch off")
     ap.add_argument("--no-w4a16", action="store_true")
+    ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out")
+    ap.add_argument("--no-rows", action="store_true", help="skip the main table (with --sweep: tune only)")
     args = ap.parse_args(argv)
     if not torch.cuda.is_available():
         print("fq.bench kernels: needs a CUDA device", file=sys.stderr)
@@ -348,8 +352,9 @@ def main(argv=None) -> int:
     bw = copy_bandwidth()
     rate = int8_rate()
     print(f"copy bandwidth {bw:.3f} TB/s (read+write); int8 torch._int_mm 8192^3 {rate:.0f} TOPS", flush=True)
-    rows = run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
-    sweep = run_sweep(shapes, ms) if args.sweep else []
+    rows = [] if args.no_rows else run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
+    skip = {int(k) for k in args.skip_kinds.split(",") if k.strip()}
+    sweep = run_sweep(shapes, ms, skip_kinds=skip) if args.sweep else []
     w4a16 = [] if args.no_w4a16 else w4a16_rows(bw)
     tg = targets(rows)
     date = _dt.date.today().isoformat()

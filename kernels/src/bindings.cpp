@@ -104,7 +104,7 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // Kernel choice. kind: 0 auto, 1 small-M kernel (s8 MMA for INT4), 2 small-M kernel with the
 // native s4 MMA, 3 wgmma (sm_90a), 4 wgmma with 2-CTA clusters sharing the weight tile (multicast),
 // 5 small-M kernel with the activations resident in shared memory (p2: CTAs, 0 = one wave), 6 the
-// same with the native s4 MMA (tests of the sm_8x path).
+// same with the native s4 MMA (tests of the sm_8x path), 8 kind 5 with a ring twice as deep.
 // 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Kinds 4, 5 and 7 are not
 // chosen by auto dispatch until measured on a GPU (docs/kernels.md). p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
 // Tuned on the H100 sweep (docs/kernels.md): 32-row CTAs (wr = 2) beat 16-row ones at every M
@@ -264,9 +264,10 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     if (p1 > 0) c.wr = static_cast<int>(p1);
     if (p2 > 0) c.split = static_cast<int>(p2);
     skinny(c, kind == 2 && wbits == 4);
-  } else if (kind == 5 || kind == 6) {
+  } else if (kind == 5 || kind == 6 || kind == 8) {
     fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, false);
     c.wr = 2;
+    c.stages = kind == 8 ? 1 : 0;
     if (p0 > 0) c.nt = static_cast<int>(p0);
     if (p1 > 0) c.wr = static_cast<int>(p1);
     c.split = static_cast<int>(p2);  // CTAs; 0: as many as fit in one wave

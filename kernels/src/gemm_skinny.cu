@@ -396,22 +396,24 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
 // kernel above this reads the activations from L2 once per CTA instead of once per row tile and
 // keeps more weight bytes in flight across tiles. Same k-slot assignment, same epilogue, so the
 // outputs are the same bits.
-template <int MODE, int NT, int RT>
+// DEEP doubles the ring (12 INT4 / 8 INT8 stages) for shapes whose codes leave the room: more
+// weight bytes in flight per SM, the bound of a weight-streaming kernel at small M.
+template <int MODE, int NT, int RT, bool DEEP>
 struct RTr {
   using B = Tr<MODE, NT, RT>;
   static constexpr int KS = B::KS, BM = B::BM;
   static constexpr int RING = B::A_BYTES;                        // weight bytes per stage
-  static constexpr int STAGES = B::WBITS == 8 ? 4 : 6;           // int8 rows are twice as long
+  static constexpr int STAGES = (B::WBITS == 8 ? 4 : 6) * (DEEP ? 2 : 1);  // int8 rows are twice as long
   static constexpr int B_CHUNK = NT * 8 * B::BSTRIDE;            // one 128-channel chunk of tokens
   static constexpr int RED_BYTES = B::RED_BYTES;
   static int act_bytes(int K) { return ((K + BK - 1) / BK) * B_CHUNK; }
   static int smem(int K) { return STAGES * RING + RED_BYTES + act_bytes(K); }
 };
 
-template <int MODE, int NT, int RT>
+template <int MODE, int NT, int RT, bool DEEP>
 __global__ void __launch_bounds__(THREADS, 1) skinny_resident_kernel(GemmArgs g) {
   using C = Tr<MODE, NT, RT>;
-  using R = RTr<MODE, NT, RT>;
+  using R = RTr<MODE, NT, RT, DEEP>;
   constexpr int STAGES = R::STAGES;
   constexpr int KS = C::KS;
   extern __shared__ __align__(16) uint8_t smem[];
@@ -501,10 +503,10 @@ __global__ void __launch_bounds__(THREADS, 1) skinny_resident_kernel(GemmArgs g)
   cp_async_wait<0>();
 }
 
-template <int MODE, int NT, int RT>
+template <int MODE, int NT, int RT, bool DEEP>
 cudaError_t launch_resident_t(const GemmArgs& g, int ctas, cudaStream_t stream, bool pdl) {
-  using R = RTr<MODE, NT, RT>;
-  auto kern = skinny_resident_kernel<MODE, NT, RT>;
+  using R = RTr<MODE, NT, RT, DEEP>;
+  auto kern = skinny_resident_kernel<MODE, NT, RT, DEEP>;
   const int smem = R::smem(g.K);
   if (smem > kResidentSmemMax) return cudaErrorInvalidValue;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), kResidentSmemMax);
@@ -576,16 +578,24 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
   return cudaErrorInvalidValue;
 }
 
+template <int MODE, bool DEEP>
+cudaError_t launch_resident_ring(const GemmArgs& g, SkinnyCfg c, cudaStream_t st, bool pdl) {
+  switch (c.nt * 10 + c.wr) {
+    case 22: return launch_resident_t<MODE, 2, 2, DEEP>(g, c.split, st, pdl);
+    case 42: return launch_resident_t<MODE, 4, 2, DEEP>(g, c.split, st, pdl);
+    case 82: return launch_resident_t<MODE, 8, 2, DEEP>(g, c.split, st, pdl);
+    case 84: return launch_resident_t<MODE, 8, 4, DEEP>(g, c.split, st, pdl);
+    default: return cudaErrorInvalidValue;
+  }
+}
+
+// c.stages: 0 the default ring, 1 the deep one (DEEP above).
 template <int MODE>
 cudaError_t launch_resident_mode(const GemmArgs& g, SkinnyCfg c, cudaStream_t st, bool pdl) {
   if (g.K % 32 != 0 || g.M > c.nt * 8) return cudaErrorInvalidValue;
-  switch (c.nt * 10 + c.wr) {
-    case 22: return launch_resident_t<MODE, 2, 2>(g, c.split, st, pdl);
-    case 42: return launch_resident_t<MODE, 4, 2>(g, c.split, st, pdl);
-    case 82: return launch_resident_t<MODE, 8, 2>(g, c.split, st, pdl);
-    case 84: return launch_resident_t<MODE, 8, 4>(g, c.split, st, pdl);
-    default: return cudaErrorInvalidValue;
-  }
+  if (c.stages == 0) return launch_resident_ring<MODE, false>(g, c, st, pdl);
+  if (c.stages == 1) return launch_resident_ring<MODE, true>(g, c, st, pdl);
+  return cudaErrorInvalidValue;
 }
 
 }  // namespace
@@ -610,15 +620,22 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
   return cudaErrorInvalidValue;
 }
 
-template <int MODE>
-int resident_smem(int K, SkinnyCfg c) {
+template <int MODE, bool DEEP>
+int resident_smem_ring(int K, SkinnyCfg c) {
   switch (c.nt * 10 + c.wr) {
-    case 22: return RTr<MODE, 2, 2>::smem(K);
-    case 42: return RTr<MODE, 4, 2>::smem(K);
-    case 82: return RTr<MODE, 8, 2>::smem(K);
-    case 84: return RTr<MODE, 8, 4>::smem(K);
+    case 22: return RTr<MODE, 2, 2, DEEP>::smem(K);
+    case 42: return RTr<MODE, 4, 2, DEEP>::smem(K);
+    case 82: return RTr<MODE, 8, 2, DEEP>::smem(K);
+    case 84: return RTr<MODE, 8, 4, DEEP>::smem(K);
     default: return -1;
   }
+}
+
+template <int MODE>
+int resident_smem(int K, SkinnyCfg c) {
+  if (c.stages == 0) return resident_smem_ring<MODE, false>(K, c);
+  if (c.stages == 1) return resident_smem_ring<MODE, true>(K, c);
+  return -1;
 }
 
 bool skinny_resident_fits(int M, int K, int wbits, SkinnyCfg c) {

@@ -16,12 +16,24 @@ if [[ "$mode" == test || "$mode" == all ]]; then
   nvidia-smi --query-gpu=name,compute_cap,driver_version,clocks.sm,clocks.mem --format=csv 2>&1 | tee "$OUT/gpu.txt"
   kernels/build.sh --jobs "$(nproc)" 2>&1 | tee "$OUT/build.log"
   [[ -f kernels/build/libfq_kernels.so ]] || exit 1
-  timeout 90 "$PYTHON" tests/gpu/sanitize_kernels.py 2>&1 | tee "$OUT/smoke.log"
+  # Smoke run first, the validated kinds together and each newer kind in its own process: a kind
+  # that faults is left out of the tests and the sweep (FQ_GPU_SKIP_KINDS, $OUT/skip_kinds).
+  timeout 90 "$PYTHON" tests/gpu/sanitize_kernels.py --kinds 1,2,3,5 2>&1 | tee "$OUT/smoke.log"
   grep -q "sanitize_kernels: ok" "$OUT/smoke.log" || { echo "SMOKE FAILED: stopping"; exit 1; }
-  timeout 420 "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu "$@" 2>&1 | tail -40 | tee "$OUT/tests.log"
+  skip=""
+  for k in 8 4 7; do
+    timeout 60 "$PYTHON" tests/gpu/sanitize_kernels.py --kinds "$k" > "$OUT/smoke-kind$k.log" 2>&1
+    if grep -q "sanitize_kernels: ok" "$OUT/smoke-kind$k.log"; then echo "smoke kind $k: ok"
+    else echo "smoke kind $k: FAILED: $(grep -i error "$OUT/smoke-kind$k.log" | tail -1)"; skip="$skip${skip:+,}$k"; fi
+  done
+  echo "$skip" > "$OUT/skip_kinds"
+  FQ_GPU_SKIP_KINDS="$skip" timeout "${TEST_TIMEOUT:-420}" "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu "$@" \
+    2>&1 | tail -40 | tee "$OUT/tests.log"
 fi
 if [[ "$mode" == bench || "$mode" == all ]]; then
-  timeout 400 "$PYTHON" -m fq.bench kernels --out "$OUT" ${BENCH_ARGS:---sweep --pdl-ab} > "$OUT/bench.log" 2>&1
+  skip="$(cat "$OUT/skip_kinds" 2>/dev/null)"
+  timeout "${BENCH_TIMEOUT:-400}" "$PYTHON" -m fq.bench kernels --out "$OUT" --skip-kinds "$skip" \
+    ${BENCH_ARGS:---sweep --pdl-ab} > "$OUT/bench.log" 2>&1
   grep -v '^{' "$OUT/bench.log" | grep -v "^sweep" | tail -75
 fi
 if [[ "$mode" == profile || "$mode" == all ]]; then

@@ -10,6 +10,18 @@ from fq import kernels  # noqa: E402
 from fq.quant import pack_int4  # noqa: E402
 
 kernels.load()
+# --kinds 1,3,5: run only these linear_cfg kinds (the prologue and W4A16 always run), so a kind
+# that faults can be told apart from the rest, each in its own process.
+kinds = {1, 2, 3, 4, 5, 7, 8}
+if "--kinds" in sys.argv:
+    kinds = {int(k) for k in sys.argv[sys.argv.index("--kinds") + 1].split(",") if k}
+
+
+def cfg(kind, *args):
+    if kind in kinds:
+        torch.ops.fq.linear_cfg(*args[:5], args[5], kind, *args[6:])
+        torch.cuda.synchronize()
+
 
 torch.manual_seed(0)
 dev = "cuda"
@@ -18,24 +30,26 @@ x = torch.randn(M, K, device=dev, dtype=torch.bfloat16)
 inv = torch.rand(K, device=dev) + 0.5
 for bits in (4, 8):
     codes, delta = torch.ops.fq.prologue(x, inv, 32, bits, 1.0)
+    c16, d16 = torch.ops.fq.prologue(x[:16], inv, 32, bits, 1.0)
     q = 2 ** (bits - 1) - 1
     w = torch.randint(-q, q + 1, (N, K), device=dev, dtype=torch.int8)
     wq = pack_int4(w.cpu()).to(dev) if bits == 4 else w
     s = torch.rand(N, device=dev) + 0.1
     b = torch.randn(N, device=dev)
-    torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 1, 8, 4, 3, torch.bfloat16)      # small M, split 3
-    torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 1, 2, 1, 1, torch.float32)       # token groups
-    torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 5, 8, 2, 3, torch.bfloat16)      # resident activations
+    cfg(1, codes, delta, wq, s, b, bits, 8, 4, 3, torch.bfloat16)      # small M, split 3
+    cfg(1, codes, delta, wq, s, b, bits, 2, 1, 1, torch.float32)       # token groups
+    cfg(5, codes, delta, wq, s, b, bits, 8, 2, 3, torch.bfloat16)      # resident activations
+    cfg(8, c16, d16, wq, s, b, bits, 2, 2, 5, torch.bfloat16)          # the same, deep ring
     if bits == 4:
-        torch.ops.fq.linear_cfg(codes, delta, wq, s, b, bits, 2, 4, 2, 2, torch.float16)   # sm_8x INT4-MMA path
+        cfg(2, codes, delta, wq, s, b, bits, 4, 2, 2, torch.float16)   # sm_8x INT4-MMA path
     if torch.cuda.get_device_capability() == (9, 0):
         big = torch.ops.fq.prologue(torch.randn(300, K, device=dev, dtype=torch.bfloat16), None, 32, bits, 1.0)
-        torch.ops.fq.linear_cfg(big[0], big[1], wq, s, b, bits, 3, 2, 1, 256, torch.bfloat16)  # wgmma
-        torch.ops.fq.linear_cfg(big[0], big[1], wq, s, None, bits, 3, 1, 2, 64, torch.bfloat16)
-        torch.ops.fq.linear_cfg(big[0], big[1], wq, s, b, bits, 4, 2, 1, 256, torch.bfloat16)  # 2-CTA clusters
-        torch.ops.fq.linear_cfg(big[0], big[1], wq, s, b, bits, 7, 2, 1, 256, torch.bfloat16)  # unpacker warps
+        cfg(3, big[0], big[1], wq, s, b, bits, 2, 1, 256, torch.bfloat16)  # wgmma
+        cfg(3, big[0], big[1], wq, s, None, bits, 1, 2, 64, torch.bfloat16)
+        cfg(4, big[0], big[1], wq, s, b, bits, 2, 1, 256, torch.bfloat16)  # 2-CTA clusters
+        cfg(7, big[0], big[1], wq, s, b, bits, 2, 1, 256, torch.bfloat16)  # unpacker warps
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)
 torch.cuda.synchronize()
-print("sanitize_kernels: ok")
+print(f"sanitize_kernels: ok (kinds {sorted(kinds)})")

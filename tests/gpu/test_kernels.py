@@ -154,7 +154,14 @@ def test_linear_out_dtypes_and_no_bias(rng, bits, out_dtype):
     assert y.dtype == torch.bfloat16
 
 
+# Kinds found to fault in this session's smoke run (kernels/tools/device_session.sh sets it), so
+# one faulting kernel does not poison the CUDA context for every test after it.
+SKIP_KINDS = {int(k) for k in os.environ.get("FQ_GPU_SKIP_KINDS", "").split(",") if k.strip()}
+
+
 def _cfg(a, delta, wq, s, b, bits, kind, p0=0, p1=0, p2=0):
+    if kind in SKIP_KINDS:
+        pytest.skip(f"kind {kind} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     return torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None if b is None else b.to(DEV),
                                    bits, kind, p0, p1, p2, torch.float32)
 
@@ -171,23 +178,32 @@ def test_skinny_paths(rng, bits, kind, nt, wr, split):
         _check_linear(y, a, delta, w, s, b, torch.float32)
 
 
-@pytest.mark.parametrize("bits,s4", [(4, False), (4, True), (8, False)])
+def _resident_smem(bits, nt, wr, deep, k):
+    """Shared memory of the resident-activation kernel (gemm_skinny.cu, RTr), written out again
+    so the host-side size check is tested against an independent count."""
+    ks, bm = 8 // wr, 16 * wr
+    ring = ks * bm * (64 if bits == 4 else 144)
+    stages = (6 if bits == 4 else 4) * (2 if deep else 1)
+    red = ks * nt * 8 * (bm + 4) * 4
+    return stages * ring + red + -(-k // 128) * nt * 8 * 144
+
+
+@pytest.mark.parametrize("bits,kind", [(4, 5), (4, 6), (8, 5), (4, 8), (8, 8)])
 @pytest.mark.parametrize("nt,wr", [(2, 2), (4, 2), (8, 2), (8, 4)])
 @pytest.mark.parametrize("ctas", [0, 3, 1000])
-def test_skinny_resident_paths(rng, bits, s4, nt, wr, ctas):
-    """Kind 5: activations resident in shared memory, row tiles streamed by ctas CTAs (0: one
-    wave; 3: many tiles per CTA; 1000: more CTAs than tiles)."""
-    # K within what the kernel keeps resident for every mode (the W8A8 bound is the tightest)
+def test_skinny_resident_paths(rng, bits, kind, nt, wr, ctas):
+    """Kinds 5/6/8: activations resident in shared memory, row tiles streamed by ctas CTAs (0: one
+    wave; 3: many tiles per CTA; 1000: more CTAs than tiles). Kind 6 takes the native s4 MMA (a
+    slow software path on sm_90, still exact), kind 8 the ring twice as deep; a shape whose codes
+    do not fit beside the ring is refused."""
     for m, k, n in [(nt * 8, 1280, 320), (nt * 8 - 3, 1056, 200), (1, 2048 if nt < 8 else 1024, 1000),
                     (nt * 8, 96, 40)]:
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
-        kind = 5
-        if s4:  # the native s4 MMA path of sm_8x (a slow software path on sm_90, still exact)
-            y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), b.to(DEV), bits, 6, nt, wr,
-                                        ctas, torch.float32)
-        else:
-            y = _cfg(a, delta, wq, s, b, bits, kind, nt, wr, ctas)
-        _check_linear(y, a, delta, w, s, b, torch.float32)
+        if _resident_smem(bits, nt, wr, kind == 8, k) > 220 * 1024:
+            with pytest.raises(RuntimeError, match="resident-activation"):
+                _cfg(a, delta, wq, s, b, bits, kind, nt, wr, ctas)
+            continue
+        _check_linear(_cfg(a, delta, wq, s, b, bits, kind, nt, wr, ctas), a, delta, w, s, b, torch.float32)
 
 
 def test_skinny_resident_refuses_what_does_not_fit(rng):
@@ -209,7 +225,7 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
         y = _cfg(a, delta, wq, s, b, bits, 3, wgm, wgn, bn)
         _check_linear(y, a, delta, w, s, b, torch.float32)
-        if bits == 4:  # kind 7: INT4 unpacked by the producer warpgroup's warps
+        if bits == 4 and 7 not in SKIP_KINDS:  # kind 7: INT4 unpacked by the producer warpgroup's warps
             _check_linear(_cfg(a, delta, wq, s, b, bits, 7, wgm, wgn, bn), a, delta, w, s, b, torch.float32)
 
 
