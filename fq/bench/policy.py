@@ -339,12 +339,19 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             if dev.type == "cuda":
                 torch.cuda.synchronize()
                 torch.cuda.reset_peak_memory_stats()
-            rec.update(time_call(lambda: sample_actions(model, obs, noise), warmup, iterations, dev))
+            def observation_to_action(model=model, obs=obs, noise=noise):
+                # One CUDA-graph-tree generation per observation: every compiled call would
+                # otherwise start its own and free the tensors the earlier targets handed on
+                # (prefix embeddings, KV cache, backbone features). A counter step in eager arms.
+                torch.compiler.cudagraph_mark_step_begin()
+                return sample_actions(model, obs, noise)
+
+            rec.update(time_call(observation_to_action, warmup, iterations, dev))
             if dev.type == "cuda":
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
             if profile_calls > 0:
-                profile_arm(rec, model, targets, lambda: sample_actions(model, obs, noise), profile_calls, dev)
+                profile_arm(rec, model, targets, observation_to_action, profile_calls, dev)
         except Exception as e:  # an arm that fails is reported, the others still run
             rec["error"] = f"{type(e).__name__}: {e}"[:500]
         result["arms"][arm] = rec

@@ -107,15 +107,21 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // same with the native s4 MMA (tests of the sm_8x path), 8 kind 5 with a ring twice as deep.
 // 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Kinds 4, 5 and 7 are not
 // chosen by auto dispatch until measured on a GPU (docs/kernels.md). p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
-// Tuned on the H100 sweep (docs/kernels.md): 32-row CTAs (wr = 2) beat 16-row ones at every M
-// (half the activation re-reads from L2); split-K across CTAs pays only for long K or few tiles.
-fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, bool w4a16) {
+// Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
+// Small M: 32-row CTAs (wr = 2) by default; 64-row CTAs (wr = 4) where the grid has rows to spare
+// (wide N) or K is long (fewer activation re-reads per weight byte, split-K fills the machine).
+// INT4 rows are half as long, so INT4 takes the wide CTAs from a smaller N than INT8.
+// wbits: 4, 8, or 16 for the weight-only W4A16 GEMV.
+fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
+  const bool w4a16 = wbits == 16;
   fqk::SkinnyCfg c{};
   if (w4a16 && M <= 8) c.nt = 1;
   else if (M <= 16) c.nt = 2;
   else if (M <= 32) c.nt = 4;
   else c.nt = 8;
-  c.wr = w4a16 ? (c.nt <= 2 ? 1 : (c.nt == 4 ? 2 : 4)) : 2;
+  if (w4a16) c.wr = c.nt <= 2 ? 1 : (c.nt == 4 ? 2 : 4);
+  else if (wbits == 4) c.wr = (N >= 4608 && c.nt <= 4) || (K >= 6144 && c.nt == 2) || K >= 16384 ? 4 : 2;
+  else c.wr = (N >= 8192 && c.nt <= 4) || K >= 16384 ? 4 : 2;
   c.stages = 0;
   const int64_t bm = 16 * c.wr, ks = 8 / c.wr;
   const int64_t tiles = ((N + bm - 1) / bm) * ((M + c.nt * 8 - 1) / (c.nt * 8));
@@ -123,16 +129,20 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, bool w4a16)
   int64_t split = 1;
   if (K >= 4096 || (c.nt == 8 && tiles < 96)) {
     split = (2 * static_cast<int64_t>(sms)) / std::max<int64_t>(tiles, 1);
-    split = std::min<int64_t>({split, 4, std::max<int64_t>(kc / ks, 1)});
+    split = std::min<int64_t>({split, K >= 16384 ? 8 : 4, std::max<int64_t>(kc / ks, 1)});
   }
   c.split = static_cast<int>(std::max<int64_t>(split, 1));
   return c;
 }
 
-fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int sms) {
-  struct Cand { int wgm, wgn, bn, per_sm; double eff; };
-  const Cand cands[] = {{2, 1, 256, 1, 1.0}, {1, 2, 128, 1, 0.95}, {2, 1, 128, 1, 0.85},
-                        {1, 2, 64, 1, 0.8},  {1, 1, 128, 1, 0.65}, {1, 1, 64, 2, 0.55}};
+// The wgmma tile: one 64 x 64 warpgroup tile at M <= 64; above, the fewest tile-waves weighted
+// by a per-tile efficiency measured on the H100 (INT4 favours two consumer warpgroups along M,
+// which share the unpacked weight tile).
+fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int sms, int wbits) {
+  if (M <= 64) return {1, 1, 64};
+  struct Cand { int wgm, wgn, bn, per_sm; double eff8, eff4; };
+  const Cand cands[] = {{2, 1, 256, 1, 1.0, 1.0}, {1, 2, 128, 1, 0.95, 0.4}, {2, 1, 128, 1, 0.85, 0.8},
+                        {1, 2, 64, 1, 0.8, 0.4},   {1, 1, 128, 1, 0.65, 0.4}, {1, 1, 64, 2, 0.55, 0.45}};
   double best = 1e300;
   fqk::WgmmaCfg pick{2, 1, 256};
   for (const Cand& c : cands) {
@@ -140,10 +150,18 @@ fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int sms) {
     const int64_t tiles = ((M + bmt - 1) / bmt) * ((N + bnt - 1) / bnt);
     const int64_t slots = static_cast<int64_t>(sms) * c.per_sm;
     const int64_t waves = (tiles + slots - 1) / slots;
-    const double cost = static_cast<double>(waves * c.per_sm) * static_cast<double>(bmt * bnt) / c.eff;
+    const double eff = wbits == 4 ? c.eff4 : c.eff8;
+    const double cost = static_cast<double>(waves * c.per_sm) * static_cast<double>(bmt * bnt) / eff;
     if (cost < best * 0.999) { best = cost; pick = {c.wgm, c.wgn, c.bn}; }
   }
   return pick;
+}
+
+// Kind 0: the wgmma kernel above 64 tokens, and from 33 tokens where it wins on the H100: wide
+// N, or INT8 weights short enough in K (INT4 at narrow N stays on the small-M kernel: its
+// unpack costs the wgmma consumers more than the tile saves).
+bool auto_takes_wgmma(int64_t M, int64_t N, int64_t K, int wbits) {
+  return M > 64 || (M > 32 && (N > 4096 || (wbits == 8 && K < 12288)));
 }
 
 // Ticket counters of the split-K fix-up: one int per output tile, zero between launches (the
@@ -253,19 +271,19 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     }, name);
   };
   if (kind == 0) {
-    if ((M > 64 || (M > 32 && N > 4096)) && wgmma_ok(codes)) {
-      check_cuda(fqk::launch_wgmma(g, wb, wgmma_auto(M, N, sms), stream, pdl), name);
+    if (auto_takes_wgmma(M, N, Kp, wb) && wgmma_ok(codes)) {
+      check_cuda(fqk::launch_wgmma(g, wb, wgmma_auto(M, N, sms, wb), stream, pdl), name);
     } else {
-      skinny(skinny_auto(M, N, Kp, sms, false), native_s4);
+      skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
     }
   } else if (kind == 1 || kind == 2) {
-    fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, false);
+    fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
     if (p0 > 0) c.nt = static_cast<int>(p0);
     if (p1 > 0) c.wr = static_cast<int>(p1);
     if (p2 > 0) c.split = static_cast<int>(p2);
     skinny(c, kind == 2 && wbits == 4);
   } else if (kind == 5 || kind == 6 || kind == 8) {
-    fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, false);
+    fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
     c.wr = 2;
     c.stages = kind == 8 ? 1 : 0;
     if (p0 > 0) c.nt = static_cast<int>(p0);
@@ -276,7 +294,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
   } else if (kind == 3 || kind == 4 || kind == 7) {
     TORCH_CHECK(wgmma_ok(codes), name, ": the wgmma kernel needs an sm_90 device and an sm_90 build");
-    fqk::WgmmaCfg c = wgmma_auto(M, N, sms);
+    fqk::WgmmaCfg c = wgmma_auto(M, N, sms, wb);
     if (p0 > 0) c.wgm = static_cast<int>(p0);
     if (p1 > 0) c.wgn = static_cast<int>(p1);
     if (p2 > 0) c.bn = static_cast<int>(p2);
@@ -344,7 +362,7 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   a.M = static_cast<int>(M);
   a.N = static_cast<int>(N);
   a.K = static_cast<int>(Kp);
-  fqk::SkinnyCfg c = skinny_auto(M, N, Kp, device_sms(x), true);
+  fqk::SkinnyCfg c = skinny_auto(M, N, Kp, device_sms(x), 16);
   if (nt > 0) c.nt = static_cast<int>(nt);
   if (split > 0) c.split = static_cast<int>(split);
   auto stream = at::cuda::getCurrentCUDAStream();

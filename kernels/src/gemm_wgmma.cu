@@ -218,8 +218,7 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
   if (wg == 0) {
     // ------------------------------- producer ----------------------------------------------------
     // Version 4's unpacker warps do real work: they keep the launch's register budget (168, which
-    // the consumers also fit in without spills). Under a 40-register cap these variants failed on
-    // the H100 (unspecified launch failure, 2026-12-14); the cap is the suspected cause (unverified).
+    // the consumers also fit in without spills).
     if constexpr (C::NC == 2 && !C::PU) setmaxnreg_dec<40>();
     if (tid == 0) {
       tma_prefetch_desc(&tmA);
@@ -245,8 +244,10 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         load_w(slot, s);
         tma_load_2d(base + slot * C::STAGE, &tmA, s * 128, m0, bar_base + 8 * slot);
       }
-    } else if constexpr (C::PU) {
+    } else if (C::PU && tid >= 32) {
       // ---------------------------- unpackers (warps 1..3) -------------------------------------
+      // (lanes 1..31 of warp 0 stay idle: taking them in made `ut` negative, so the unpack
+      // indexed shared memory below the tile: the launch failure of 2026-12-14)
       const int ut = tid - 32;  // 0 .. 95
       for (int s = 0; s < KC; ++s) {
         const int slot = s % STAGES, u = s % C::UST;

@@ -14,7 +14,13 @@ mode="${1:-all}"
 shift || true
 if [[ "$mode" == test || "$mode" == all ]]; then
   nvidia-smi --query-gpu=name,compute_cap,driver_version,clocks.sm,clocks.mem --format=csv 2>&1 | tee "$OUT/gpu.txt"
-  kernels/build.sh --jobs "$(nproc)" 2>&1 | tee "$OUT/build.log"
+  # A build carried from another machine with the same torch is used if it loads; else build.
+  if "$PYTHON" -c "from fq import kernels; kernels.load(); print('carried build:', kernels.build_info())" 2>&1 \
+      | tee "$OUT/build.log" | grep -q "carried build"; then
+    cat "$OUT/build.log"
+  else
+    kernels/build.sh --jobs "$(nproc)" 2>&1 | tee "$OUT/build.log"
+  fi
   [[ -f kernels/build/libfq_kernels.so ]] || exit 1
   # Smoke run first, the validated kinds together and each newer kind in its own process: a kind
   # that faults is left out of the tests and the sweep (FQ_GPU_SKIP_KINDS, $OUT/skip_kinds).
@@ -24,7 +30,11 @@ if [[ "$mode" == test || "$mode" == all ]]; then
   for k in 8 4 7; do
     timeout 60 "$PYTHON" tests/gpu/sanitize_kernels.py --kinds "$k" > "$OUT/smoke-kind$k.log" 2>&1
     if grep -q "sanitize_kernels: ok" "$OUT/smoke-kind$k.log"; then echo "smoke kind $k: ok"
-    else echo "smoke kind $k: FAILED: $(grep -i error "$OUT/smoke-kind$k.log" | tail -1)"; skip="$skip${skip:+,}$k"; fi
+    else
+      echo "smoke kind $k: FAILED: $(grep -i error "$OUT/smoke-kind$k.log" | tail -1)"; skip="$skip${skip:+,}$k"
+      command -v compute-sanitizer >/dev/null && timeout 90 compute-sanitizer --tool memcheck --print-limit 4 \
+        "$PYTHON" tests/gpu/sanitize_kernels.py --kinds "$k" 2>&1 | grep -v "Host Frame" | head -30
+    fi
   done
   echo "$skip" > "$OUT/skip_kinds"
   FQ_GPU_SKIP_KINDS="$skip" timeout "${TEST_TIMEOUT:-420}" "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu "$@" \

@@ -315,8 +315,10 @@ def test_require_names_the_op():
 @pytest.mark.skipif(shutil.which("compute-sanitizer") is None, reason="compute-sanitizer not on PATH")
 def test_compute_sanitizer_memcheck():
     env = dict(os.environ, PYTHONPATH=str(HERE.parents[1]))
+    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8) if k not in SKIP_KINDS)
     proc = subprocess.run(["compute-sanitizer", "--tool", "memcheck", "--error-exitcode", "3", sys.executable,
-                           str(HERE / "sanitize_kernels.py")], capture_output=True, text=True, env=env, timeout=900)
+                           str(HERE / "sanitize_kernels.py"), "--kinds", kinds], capture_output=True, text=True,
+                          env=env, timeout=900)
     tail = (proc.stdout + proc.stderr)[-4000:]
     assert proc.returncode == 0, tail
     assert "ERROR SUMMARY: 0 errors" in proc.stdout + proc.stderr, tail

@@ -14,7 +14,8 @@ export PYTHONPATH=/tmp/site:$PWD HF_HUB_OFFLINE=1 PYTHONUNBUFFERED=1
 # reuses the compiled graphs of an earlier one.
 export TORCHINDUCTOR_CACHE_DIR="$PWD/.device/inductor" TRITON_CACHE_DIR="$PWD/.device/triton"
 t0=$(date +%s)
-if [[ ! -f kernels/build/libfq_kernels.so ]]; then
+# A carried build is used if it loads here (same torch); otherwise build for the GPU present.
+if ! python3 -c "from fq import kernels; kernels.load()" >"$OUT/load.log" 2>&1; then
   kernels/build.sh --jobs "$(nproc)" >"$OUT/build.log" 2>&1
   echo "build rc=$? $(( $(date +%s) - t0 ))s"
 fi
