@@ -358,7 +358,9 @@ def main(argv=None) -> int:
     w4a16 = [] if args.no_w4a16 else w4a16_rows(bw)
     tg = targets(rows)
     date = _dt.date.today().isoformat()
-    res = {"device": props.name, "date": date, "sms": props.multi_processor_count, "torch": torch.__version__,
+    from .policy import _commit
+    res = {"device": props.name, "date": date, "commit": _commit(), "sms": props.multi_processor_count,
+           "torch": torch.__version__,
            "kernels": kernels.build_info(), "copy_TBps": bw, "int8_TOPS": rate,
            "method": "CUDA graph of 60 calls, median of 7 replays, 6 weight copies rotated", "rows": rows,
            "w4a16": w4a16, "sweep": sweep, "targets": tg}

@@ -23,6 +23,7 @@ import gc
 import contextlib
 import datetime as _dt
 import json
+import os
 import platform
 import statistics
 import subprocess
@@ -52,6 +53,9 @@ def _protocol() -> dict:
 
 
 def _commit() -> str | None:
+    """The checkout's commit; FQ_COMMIT names it where the copy has no git history (a device)."""
+    if os.environ.get("FQ_COMMIT"):
+        return os.environ["FQ_COMMIT"]
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
                               check=True).stdout.strip()
@@ -375,7 +379,8 @@ def _write(result: dict, out_dir: Path | None, partial: bool) -> None:
     if out_dir is None:
         return
     out_dir.mkdir(parents=True, exist_ok=True)
-    name = f"policy-{result['policy']}-{result['device'].replace(' ', '_')}-{result['date']}.json"
+    size = "" if result.get("size", "full") == "full" else f"-{result['size']}"
+    name = f"policy-{result['policy']}{size}-{result['device'].replace(' ', '_')}-{result['date']}.json"
     result["partial"] = partial
     (out_dir / name).write_text(json.dumps(result, indent=1, default=str))
     result["written"] = str(out_dir / name)
