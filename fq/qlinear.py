@@ -96,15 +96,19 @@ class SitePrologue(nn.Module):
             codes, delta = kernels.prologue(flat, self.d_in, beta, self.bits, self.clip_ratio)
             out = codes.reshape(x.shape), delta.reshape(x.shape[:-1])
         else:
-            wd = torch.float64 if x.dtype == torch.float64 else torch.float32
-            z = self._apply_transform(x, wd)
-            if self.granularity == "tensor":
-                out = quantize_activations_static(z, self.bits, self.static_delta, self.site)
-            else:
-                out = quantize_activations(z, self.bits, self.clip_ratio, self.site)
+            out = self.reference(x)
         if not compiling:
             self._cache = (x, x._version, out)
         return out
+
+    def reference(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fq reference quantization of x (eq. quant after the site transform), whatever the
+        backend, uncached: what the kernel path must reproduce."""
+        wd = torch.float64 if x.dtype == torch.float64 else torch.float32
+        z = self._apply_transform(x, wd)
+        if self.granularity == "tensor":
+            return quantize_activations_static(z, self.bits, self.static_delta, self.site)
+        return quantize_activations(z, self.bits, self.clip_ratio, self.site)
 
     def clear_cache(self) -> None:
         self._cache = None
@@ -134,11 +138,14 @@ class QuantLinear(nn.Module):
         # original compute dtype; the placeholder holds no data and is not saved.
         self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
 
-    def codes(self) -> torch.Tensor:
-        """Unpacked int8 weight codes [n, d] (cached)."""
-        if self._unpacked is None or self._unpacked.device != self.weight_codes.device:
-            self._unpacked = unpack_int4(self.weight_codes) if self.bits == 4 else self.weight_codes
-        return self._unpacked
+    def codes(self, cache: bool = True) -> torch.Tensor:
+        """Unpacked int8 weight codes [n, d] (cached unless ``cache`` is False)."""
+        if self._unpacked is not None and self._unpacked.device == self.weight_codes.device:
+            return self._unpacked
+        codes = unpack_int4(self.weight_codes) if self.bits == 4 else self.weight_codes
+        if cache:
+            self._unpacked = codes
+        return codes
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.shape[-1] != self.in_features:
@@ -156,6 +163,15 @@ class QuantLinear(nn.Module):
         else:
             y = integer_linear(codes.reshape(-1, self.in_features), delta.reshape(-1), self.codes(),
                                self.weight_scale.to(delta.dtype), self.bias)
+        out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
+        return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
+
+    def reference(self, x: torch.Tensor) -> torch.Tensor:
+        """This consumer's output by the fq reference path (eq. integer on the reference codes),
+        whatever the backend; caches nothing (the unpacked weight codes are dropped after use)."""
+        codes, delta = self.prologue.reference(x)
+        y = integer_linear(codes.reshape(-1, self.in_features), delta.reshape(-1), self.codes(cache=False),
+                           self.weight_scale.to(delta.dtype), self.bias)
         out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
         return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
 
@@ -228,3 +244,45 @@ def set_backend(model: nn.Module, backend: str) -> int:
                 m.clear_cache()
             n += 1
     return n
+
+
+def kernel_reference_agreement(model: nn.Module, run, rel_tol: float = 2.0 ** -8,
+                               min_code_agreement: float = 0.9999) -> dict:
+    """Run ``run()`` once and check, at every :class:`QuantLinear` it calls, that the output
+    equals this consumer's reference path (:meth:`QuantLinear.reference`) on the same input:
+    activation codes identical (share ``code_agreement``) and outputs within ``rel_tol`` in
+    relative L2 (default one bf16 unit in the last place: both sides round once to the output
+    dtype). Checking each site on its own input keeps the chaotic growth of 4-bit rounding
+    flips through many layers out of the verdict."""
+    stats = {"sites": 0, "calls": 0, "codes": 0, "codes_equal": 0, "worst_rel_l2": 0.0, "worst_site": None}
+    hooks = []
+
+    def check(mod: QuantLinear, args, out):
+        x = args[0]
+        with torch.no_grad():
+            ck, _ = mod.prologue(x)  # the codes this call used (the prologue's cache)
+            cr, _ = mod.prologue.reference(x)
+            ref = mod.reference(x)
+            rel = float((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30))
+        stats["calls"] += 1
+        stats["codes"] += ck.numel()
+        stats["codes_equal"] += int((ck.to(torch.int16) == cr.to(torch.int16)).sum())
+        if rel >= stats["worst_rel_l2"]:
+            stats["worst_rel_l2"], stats["worst_site"] = rel, mod.name
+
+    seen = set()
+    for m in model.modules():
+        if isinstance(m, QuantLinear):
+            hooks.append(m.register_forward_hook(check))
+            seen.add(m.name)
+    try:
+        run()
+    finally:
+        for h in hooks:
+            h.remove()
+    stats["sites"] = len(seen)
+    stats["code_agreement"] = stats["codes_equal"] / max(stats["codes"], 1)
+    stats["rel_tol"] = rel_tol
+    stats["pass"] = bool(stats["calls"] > 0 and stats["worst_rel_l2"] <= rel_tol
+                         and stats["code_agreement"] >= min_code_agreement)
+    return stats

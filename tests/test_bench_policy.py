@@ -153,7 +153,9 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
         assert "kernels" not in r                   # CUDA only
     assert arms["fq_w4a4"]["build_s"] == pytest.approx(arms["fq_w4a4"]["load_s"] + arms["fq_w4a4"]["quantize_s"])
     assert arms["fq_w4a4"]["gate"]["pass"]  # on CPU both paths are the reference: identical
-    assert arms["fq_w4a4"]["gate"]["max_abs"] == 0.0
+    gate = arms["fq_w4a4"]["gate"]
+    assert gate["worst_rel_l2"] == 0.0 and gate["code_agreement"] == 1.0 and gate["actions_rel_l2"] == 0.0
+    assert gate["sites"] > 0 and gate["calls"] >= gate["sites"]
     assert arms["fq_w4a4"]["storage"]["ratio_to_bf16"] < 0.35
     saved = json.loads(open(res["written"]).read())
     assert saved["policy"] == policy and saved["commit"] is not None

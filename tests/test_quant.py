@@ -163,3 +163,31 @@ def test_block_size_must_divide_site_channels():
     site = Site("L3.down", 96, [Consumer("down", _linear(96, 16))])
     with pytest.raises(SiteError, match="site 'L3.down': block size beta=64 does not divide the site's 96 channels"):
         quantize_site(site, st_, SiteConfig(bits=4))
+
+
+# ---- the kernel-against-reference gate of the latency benchmark -------------------------------
+
+def _two_consumer_model(rng):
+    from fq.qlinear import QuantLinear, SitePrologue
+    T = Transform.fold_before(torch.rand(128, generator=rng) + 0.5, BlockHadamard(64))
+    pro = SitePrologue("L0.gateup", T, 4)
+    mods = [QuantLinear(n, torch.randint(-7, 8, (48, 128), generator=rng, dtype=torch.int8),
+                        torch.rand(48, generator=rng) * 1e-2 + 1e-3, torch.randn(48, generator=rng), 4, pro)
+            for n in ("gate", "up")]
+    return torch.nn.ModuleList(mods)
+
+
+def test_kernel_reference_gate_passes_the_reference_and_catches_a_wrong_consumer(rng):
+    from fq.qlinear import kernel_reference_agreement
+    model = _two_consumer_model(rng)
+    x = torch.randn(9, 128, generator=rng)
+    run = lambda: [m(x) for m in model]  # noqa: E731
+    ok = kernel_reference_agreement(model, run)
+    assert ok["pass"] and ok["sites"] == 2 and ok["calls"] == 2
+    assert ok["worst_rel_l2"] == 0.0 and ok["code_agreement"] == 1.0
+    # an output off by 1% at one consumer (as a kernel bug would be) fails the gate, named
+    wrong = model[1]
+    wrong.register_forward_hook(lambda mod, args, out: out * 1.01)
+    bad = kernel_reference_agreement(model, run)
+    assert not bad["pass"] and bad["worst_site"] == "up"
+    assert bad["worst_rel_l2"] == pytest.approx(0.01, rel=1e-3)

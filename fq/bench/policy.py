@@ -285,7 +285,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     profiling pass."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
-    from ..qlinear import set_backend
+    from ..qlinear import kernel_reference_agreement, set_backend
     from ..recipe import quantize
 
     proto = _protocol()
@@ -327,13 +327,19 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["build_s"] = rec["load_s"] + rec["quantize_s"]
                 rec["storage"] = res.storage()
                 rec["sites"] = len(res.sites)
-                # correctness gate: kernel path against the reference path of the same quantized policy
+                # correctness gate: at every quantized linear of one observation-to-action call,
+                # the kernel path against the reference path of the same quantized policy on the
+                # same input; the end-to-end difference of the actions is recorded beside it
+                # (4-bit rounding flips grow through the layers and denoising steps).
+                rec["gate"] = kernel_reference_agreement(model, lambda: sample_actions(model, obs, noise))
                 set_backend(model, "reference")
                 ref = sample_actions(model, obs, noise).float()
                 set_backend(model, "auto")
                 out = sample_actions(model, obs, noise).float()
-                rel = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
-                rec["gate"] = {"rel_l2": rel, "max_abs": float((out - ref).abs().max()), "pass": rel < 2e-2}
+                rec["gate"]["actions_rel_l2"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
+                for m in model.modules():  # the reference run cached unpacked weight codes
+                    if hasattr(m, "_unpacked"):
+                        m._unpacked = None
             if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
                 rec["prepared"] = adapter.latency_prepare(model)
             if arm != "eager_bf16" and compile_mode != "none":
@@ -400,6 +406,12 @@ def _derive(result: dict) -> None:
                                                     / (med["eager_bf16"] - med["fq_w4a4"]))
 
 
+def _gate_cell(g: dict) -> str:
+    """e.g. 'pass site 2.1e-03 codes 100.000% actions 3.5e-02'."""
+    return (f"{'pass' if g['pass'] else 'FAIL'} site {g['worst_rel_l2']:.1e} codes {100 * g['code_agreement']:.3f}% "
+            f"actions {g.get('actions_rel_l2', float('nan')):.1e}")
+
+
 def table(result: dict) -> str:
     """The arms table, then the component breakdown (:func:`component_table`)."""
     lines = [f"{result['policy']} ({result['size']}) on {result['device']}, {result['date']}, commit {result['commit']}",
@@ -415,7 +427,7 @@ def table(result: dict) -> str:
                      f"{r.get('speedup_vs_eager', float('nan')):8.2f} {r.get('speedup_vs_compiled', float('nan')):8.2f} "
                      f"{st.get('quantized_projections_MB', float('nan')):9.1f} {r.get('peak_gpu_memory_MiB', float('nan')):9.0f} "
                      f"{r.get('build_s', float('nan')):8.1f} {r.get('first_call_s', float('nan')):7.1f}  "
-                     f"{'' if g is None else ('pass' if g['pass'] else 'FAIL') + f' rel {g['rel_l2']:.1e}'}")
+                     f"{'' if g is None else _gate_cell(g)}")
     if "compilation_share_of_reduction" in result:
         lines.append(f"compilation explains {result['compilation_share_of_reduction']:.0%} of the eager-to-W4A4 reduction")
     lines += component_table(result)
