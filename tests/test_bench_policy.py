@@ -53,6 +53,12 @@ def test_kernel_categories():
     assert s["launches"] == {"fq_kernels": 1.5, "float_gemm": 0.5, "attention": 0.5, "other": 0.5}
     assert s["prologue_launches"] == 1.0
     assert s["total_ms"] == pytest.approx(0.098)
+    top = s["top"]
+    assert top[0]["name"] == GEMM_NAMES[0][:120] and top[0]["ms"] == pytest.approx(0.05)
+    assert [t["ms"] for t in top] == sorted((t["ms"] for t in top), reverse=True)
+    by = {t["name"]: t for t in top}
+    assert by[FQ_NAMES[0][:120]]["launches"] == 1.0 and by[FQ_NAMES[0][:120]]["ms"] == pytest.approx(0.01)
+    assert len(summarize_kernels(kernels, calls=2, top_n=2)["top"]) == 2
 
 
 @pytest.mark.parametrize("policy", ["groot_n17", "pi05"])

@@ -218,19 +218,25 @@ def kernel_category(name: str) -> str:
     return "other"
 
 
-def summarize_kernels(kernels, calls: int = 1) -> dict:
-    """(name, duration us) per kernel launch -> ms and launches per category per call, and
-    the fq prologue launches per call."""
+def summarize_kernels(kernels, calls: int = 1, top_n: int = 15) -> dict:
+    """(name, duration us) per kernel launch -> ms and launches per category per call, the fq
+    prologue launches per call, and the ``top_n`` kernels by time (name, launches, ms per call)."""
     cats = ("fq_kernels", "float_gemm", "attention", "other")
     ms, launches = dict.fromkeys(cats, 0.0), dict.fromkeys(cats, 0)
     prologue = 0
+    by_name: dict[str, list] = {}
     for name, us in kernels:
         c = kernel_category(name)
         ms[c] += us / 1e3 / calls
         launches[c] += 1
         prologue += "prologue" in name.lower()
+        e = by_name.setdefault(name[:120], [0, 0.0])
+        e[0] += 1
+        e[1] += us / 1e3 / calls
+    top = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top_n]
     return {"ms": ms, "launches": {c: n / calls for c, n in launches.items()}, "prologue_launches": prologue / calls,
-            "total_ms": sum(ms.values())}
+            "total_ms": sum(ms.values()),
+            "top": [{"name": n, "launches": k / calls, "ms": t} for n, (k, t) in top]}
 
 
 def profile_kernels(fn, device: torch.device) -> dict:
