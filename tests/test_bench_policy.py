@@ -176,8 +176,10 @@ def test_policy_bench_compiled_arm_records_first_call(tmp_path):
     """A compiled arm (dynamo, eager backend): the first call carries the tracing, seconds against
     milliseconds per timed call; the shims wrap the compiled targets and see every step."""
     from fq.bench.policy import run
+    before = torch.get_float32_matmul_precision()
     res = run("pi05", ["compiled_bf16"], size="tiny", device="cpu", warmup=2, iterations=3, out_dir=None,
-              compile_mode="default", compile_backend="eager", profile_calls=2)
+              compile_mode="default", compile_backend="eager", profile_calls=2, fp32_matmul="medium")
+    assert res["float32_matmul_precision"] == "medium" and torch.get_float32_matmul_precision() == before
     r = res["arms"]["compiled_bf16"]
     assert "error" not in r and "components_error" not in r, r
     assert r["compile_mode"] == "default" and r["compile_backend"] == "eager"

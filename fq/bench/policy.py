@@ -286,9 +286,13 @@ def _load(adapter, size, device, dtype, seed):
 
 def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda", seed: int = 0,
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
-        compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5) -> dict:
+        compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
+        fp32_matmul: str = "high") -> dict:
     """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
-    profiling pass."""
+    profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
+    compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
+    own ``compile_model`` sets, and matters for the float32 parts no arm quantizes (pi0.5 keeps
+    its vision tower and projector in float32)."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import kernel_reference_agreement, set_backend
@@ -306,6 +310,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
               "protocol": {**proto, "warmup": warmup, "iterations": iterations},
               "note": "seeded random weights: timing does not depend on trained values; quantized arms use RTN codes "
                       "and r = 1 to build fast (the kernels' work is identical)", "arms": {}}
+    precision_before = torch.get_float32_matmul_precision()
+    result["float32_matmul_precision"] = fp32_matmul
     for arm in arms:
         if arm not in ARMS:
             raise ValueError(f"unknown arm '{arm}'; arms: {', '.join(ARMS)}")
@@ -348,6 +354,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                         m._unpacked = None
             if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
                 rec["prepared"] = adapter.latency_prepare(model)
+            torch.set_float32_matmul_precision(fp32_matmul)
             if arm != "eager_bf16" and compile_mode != "none":
                 compile_model(model, targets, compile_mode, compile_backend)
                 rec["compile_mode"] = compile_mode
@@ -370,6 +377,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 profile_arm(rec, model, targets, observation_to_action, profile_calls, dev)
         except Exception as e:  # an arm that fails is reported, the others still run
             rec["error"] = f"{type(e).__name__}: {e}"[:500]
+        finally:
+            torch.set_float32_matmul_precision(precision_before)
         result["arms"][arm] = rec
         # Free this arm's policy, compiled graphs and CUDA-graph pools before the next arm loads, so
         # each arm's peak memory is its own.
@@ -493,6 +502,8 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--compile-mode", default="reduce-overhead", help="torch.compile mode, or 'none'")
+    p.add_argument("--fp32-matmul", default="high", choices=["highest", "high", "medium"],
+                   help="torch.set_float32_matmul_precision while arms are compiled and timed")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend ('eager': dynamo only)")
     p.add_argument("--profile-calls", type=int, default=5,
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
@@ -500,5 +511,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
+        fp32_matmul=a.fp32_matmul,
         profile_calls=a.profile_calls)
     return 0
