@@ -81,10 +81,11 @@ def save_quantized(out_dir: str | Path, model: nn.Module, sites: list[QuantizedS
             entry["consumers"].append({"name": name, "kind": kind, "bits": m.bits, "in": m.in_features,
                                        "out": m.out_features, "bias": m.bias is not None,
                                        "compute_dtype": str(m.weight.dtype).removeprefix("torch.")})
-            tensors[f"{name}/weight_codes"] = m.weight_codes.contiguous()
-            tensors[f"{name}/weight_scale"] = m.weight_scale.contiguous()
+            # own copies: after fq.qlinear.fuse_site_gemms these are views of one stacked buffer
+            tensors[f"{name}/weight_codes"] = m.weight_codes.detach().to("cpu", copy=True)
+            tensors[f"{name}/weight_scale"] = m.weight_scale.detach().to("cpu", copy=True)
             if m.bias is not None:
-                tensors[f"{name}/bias"] = m.bias.contiguous()
+                tensors[f"{name}/bias"] = m.bias.detach().to("cpu", copy=True)
         layout.append(entry)
     meta = {"format": FORMAT, "kit_version": __version__, "preset": preset.name, "preset_sha256": preset.sha256,
             "source_id": source_id, "source_revision": source_revision, "source_fingerprint": source_fingerprint,

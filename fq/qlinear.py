@@ -3,6 +3,8 @@
 - :class:`SitePrologue`  runtime z = T x then eq. (quant); one per site, shared by its
   consumers, and computed once per input tensor (the q/k/v or gate/up consumers reuse it).
 - :class:`QuantLinear`   eq. (integer) with packed INT4 or INT8 weight codes.
+- :class:`SiteGemm`      eq. (integer) for all consumers of a site in one GEMM (their weight
+  rows stacked; :func:`fuse_site_gemms` builds them for deployment).
 - :class:`WeightOnlyLinear` W4A16: float activations times dequantized INT4 weights.
 - :class:`FoldedLinear`  the float transformed projection W~ (T x) + b (no rounding), used to
   check Prop. 1 on whole policies.
@@ -112,6 +114,9 @@ class SitePrologue(nn.Module):
 
     def clear_cache(self) -> None:
         self._cache = None
+        gemm = self._modules.get("gemm")
+        if gemm is not None:
+            gemm._cache = None
 
 
 class QuantLinear(nn.Module):
@@ -151,6 +156,11 @@ class QuantLinear(nn.Module):
         if x.shape[-1] != self.in_features:
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {self.in_features}")
         codes, delta = self.prologue(x)
+        gemm = self.prologue._modules.get("gemm")
+        if gemm is not None and self.name in gemm.columns:
+            n0, n1 = gemm.columns[self.name]
+            y = gemm(codes, delta, self.prologue._use_kernel(x), x.dtype)[..., n0:n1]
+            return y.to(x.dtype if x.dtype.is_floating_point else torch.float32)
         if self.prologue._use_kernel(x):
             from . import kernels
             op = "w4a4_linear" if self.bits == 4 else "w8a8_linear"
@@ -180,6 +190,97 @@ class QuantLinear(nn.Module):
 
     def extra_repr(self) -> str:
         return f"{self.name}: in={self.in_features}, out={self.out_features}, W{self.bits}A{self.prologue.bits}"
+
+
+class SiteGemm(nn.Module):
+    """Eq. (integer) for every consumer of one site in one GEMM: their weight rows stacked, so a
+    q/k/v or gate/up site costs one prologue and one GEMM launch instead of one per consumer.
+    Each output element is the same integer sum and the same rescale as the consumer's own GEMM,
+    so the results are the same bits. Registered as ``prologue.gemm``; a consumer returns its
+    columns ``columns[name]`` of the stacked output (a view). Eagerly the output is cached for
+    the same codes tensor (the consumers of one call share it); inside ``torch.compile`` the
+    consumers' identical calls are merged by :mod:`fq.compile_passes`."""
+
+    def __init__(self, consumers: list["QuantLinear"]):
+        super().__init__()
+        first = consumers[0]
+        for c in consumers:
+            if c.bits != first.bits or c.in_features != first.in_features or c.prologue is not first.prologue:
+                raise SiteError(f"consumers '{first.name}' and '{c.name}' cannot share one GEMM: "
+                                "they need the same site prologue, width and bits")
+        self.bits = first.bits
+        self.in_features = first.in_features
+        self.columns: dict[str, tuple[int, int]] = {}
+        n0 = 0
+        for c in consumers:
+            self.columns[c.name] = (n0, n0 + c.out_features)
+            n0 += c.out_features
+        self.out_features = n0
+        dev = first.weight_codes.device
+        self.register_buffer("weight_codes", torch.cat([c.weight_codes for c in consumers]))
+        self.register_buffer("weight_scale", torch.cat([c.weight_scale for c in consumers]))
+        bias = None
+        if any(c.bias is not None for c in consumers):  # + 0 where a consumer has none: exact
+            bias = torch.cat([c.bias if c.bias is not None else torch.zeros(c.out_features, device=dev)
+                              for c in consumers])
+        self.register_buffer("bias", bias)
+        self._cache: tuple | None = None
+        self._unpacked: torch.Tensor | None = None
+        self._op_checked = False
+
+    def forward(self, codes: torch.Tensor, delta: torch.Tensor, use_kernel: bool, out_dtype: torch.dtype) -> torch.Tensor:
+        compiling = torch.compiler.is_compiling()
+        if (not compiling and self._cache is not None and self._cache[0] is codes
+                and self._cache[1] == codes._version and self._cache[2] == (use_kernel, out_dtype)):
+            return self._cache[3]
+        flat, d = codes.reshape(-1, self.in_features), delta.reshape(-1)
+        if use_kernel:
+            from . import kernels
+            op = "w4a4_linear" if self.bits == 4 else "w8a8_linear"
+            if not self._op_checked:
+                kernels.require(op)
+                self._op_checked = True
+            out = out_dtype if out_dtype in (torch.bfloat16, torch.float16, torch.float32) else None
+            y = getattr(kernels, op)(flat, d, self.weight_codes, self.weight_scale, self.bias, out_dtype=out)
+        else:
+            if self._unpacked is None or self._unpacked.device != self.weight_codes.device:
+                self._unpacked = unpack_int4(self.weight_codes) if self.bits == 4 else self.weight_codes
+            y = integer_linear(flat, d, self._unpacked, self.weight_scale.to(d.dtype), self.bias)
+        y = y.reshape(*codes.shape[:-1], self.out_features)
+        if not compiling:
+            self._cache = (codes, codes._version, (use_kernel, out_dtype), y)
+        return y
+
+    def extra_repr(self) -> str:
+        return f"bits={self.bits}, in={self.in_features}, columns={self.columns}"
+
+
+def fuse_site_gemms(model: nn.Module) -> int:
+    """Give every site with two or more :class:`QuantLinear` consumers one :class:`SiteGemm`
+    (deployment: the q/k/v and gate/up GEMMs become one launch each). The consumers' weight
+    buffers become views of the stacked ones (no second copy). Apply it once the model is on
+    its device: moving it afterwards copies those views apart (correct, but the memory is
+    spent twice). Returns how many sites were fused; calling it again fuses nothing more."""
+    groups: dict[int, list[QuantLinear]] = {}
+    for m in model.modules():
+        if isinstance(m, QuantLinear) and "gemm" not in m.prologue._modules:
+            groups.setdefault(id(m.prologue), []).append(m)
+    fused = 0
+    for consumers in groups.values():
+        if len(consumers) < 2 or len({c.bits for c in consumers}) > 1:
+            continue
+        gemm = SiteGemm(consumers)
+        for c in consumers:
+            n0, n1 = gemm.columns[c.name]
+            c.weight_codes = gemm.weight_codes[n0:n1]
+            c.weight_scale = gemm.weight_scale[n0:n1]
+            if c.bias is not None:
+                c.bias = gemm.bias[n0:n1]
+            c._unpacked = None
+        consumers[0].prologue.gemm = gemm
+        consumers[0].prologue.clear_cache()
+        fused += 1
+    return fused
 
 
 class WeightOnlyLinear(nn.Module):

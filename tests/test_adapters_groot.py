@@ -30,7 +30,7 @@ from fq.model import calibrate, fold_model, quantize_model
 from fq.policies import GROOT_TINY, CheckpointLoadError, build_groot_n17, save_checkpoint
 from fq.policies.runtime import PolicyDataError
 from fq.presets import load_preset
-from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
+from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear, fuse_site_gemms
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
 
@@ -246,13 +246,19 @@ def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs
 
 
 def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, specs, stats, tmp_path):
+    """Also through the deployment layout: one GEMM per multi-consumer site (fuse_site_gemms)
+    gives the same actions, and a checkpoint saved from it reloads to them."""
     model, sites = _quantize(policy, specs, stats, "fq_w4a4")
+    unfused = _outputs(adapter, policy, model)
+    assert fuse_site_gemms(model) == sum(sum(isinstance(m, QuantLinear) for m in qs.modules.values()) > 1
+                                         for qs in sites)  # (a weight-only AdaLN site stays as it is)
+    assert torch.equal(_outputs(adapter, policy, model), unfused)
     preset = load_preset("fq_w4a4")
     save_quantized(tmp_path, model, sites, preset=preset, source_id=policy.source_id, source_revision=None,
                    source_fingerprint=model_fingerprint(policy.model))
     fresh = adapter.load("tiny")
     load_quantized(tmp_path, fresh.model, preset=preset, backend="reference")
-    assert torch.equal(_outputs(adapter, policy, model), adapter.heldout_outputs(fresh, None))
+    assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
 
 
 # ------------------------------------------------------------------------------ command line, end to end

@@ -246,3 +246,18 @@ def test_memo_is_bypassed_while_compiling():
     assert torch.allclose(lin(x), torch.nn.functional.linear(x, lin.weight, lin.bias))  # in-place update: recomputed
     f = torch.compile(lambda t: lin(t) + lin(t), backend="eager", fullgraph=True)
     torch.testing.assert_close(f(x), 2 * torch.nn.functional.linear(x, lin.weight, lin.bias))
+
+
+@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
+def test_policy_bench_whole_compile_scope(policy):
+    """--compile-scope whole: the adapter's whole-call targets (dynamo, eager backend) trace and
+    run, each called once per observation."""
+    from fq.bench.policy import run, target_name
+    adapter, model = _tiny(policy)
+    res = run(policy, ["compiled_bf16"], size="tiny", device="cpu", warmup=1, iterations=2, out_dir=None,
+              compile_mode="default", compile_backend="eager", profile_calls=1, compile_scope="whole")
+    r = res["arms"]["compiled_bf16"]
+    assert "error" not in r and "components_error" not in r, r
+    names = [target_name(p, m) for p, m in adapter.compile_targets_whole]
+    assert res["compile_scope"] == "whole" and res["compile_targets"] == names
+    assert {k: v["calls_per_obs"] for k, v in r["components"].items()} == dict.fromkeys(names, 1)

@@ -191,3 +191,25 @@ def test_kernel_reference_gate_passes_the_reference_and_catches_a_wrong_consumer
     bad = kernel_reference_agreement(model, run)
     assert not bad["pass"] and bad["worst_site"] == "up"
     assert bad["worst_rel_l2"] == pytest.approx(0.01, rel=1e-3)
+
+
+def test_site_gemm_gives_each_consumer_the_same_bits_from_one_gemm(rng):
+    from fq.qlinear import fuse_site_gemms
+    model = _two_consumer_model(rng)
+    model[0].bias = None  # one consumer without bias: the stacked bias holds zeros there
+    x = torch.randn(2, 7, 128, generator=rng)
+    before = [m(x) for m in model]
+    assert fuse_site_gemms(model) == 1 and fuse_site_gemms(model) == 0
+    gemm = model[0].prologue.gemm
+    assert gemm.columns == {"gate": (0, 48), "up": (48, 96)} and gemm.weight_codes.shape == (96, 64)
+    # the consumers' buffers are views of the stacked ones, not second copies
+    assert model[1].weight_codes.data_ptr() == gemm.weight_codes[48:].data_ptr() and model[0].bias is None
+    after = [m(x) for m in model]
+    for b, a in zip(before, after):
+        assert a.shape == b.shape and torch.equal(a, b)
+    y_all = gemm._cache[3]
+    assert after[1].data_ptr() == y_all[..., 48:].data_ptr()  # one GEMM served both consumers
+    with pytest.raises(SiteError, match="cannot share one GEMM"):
+        from fq.qlinear import SiteGemm
+        other = _two_consumer_model(rng)
+        SiteGemm([model[0], other[1]])

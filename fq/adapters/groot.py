@@ -152,6 +152,9 @@ class GrootN17Adapter(VLAAdapter):
     # latency_prepare's memo.
     compile_targets = (("backbone", "forward"), ("action_head.vl_self_attention", "forward"),
                        ("action_head", "get_action_with_features"))
+    # --compile-scope whole: the backbone and the whole action head (feature encoding and the
+    # denoising loop) as two graphs
+    compile_targets_whole = (("backbone", "forward"), ("action_head", "get_action"))
 
     def latency_observation(self, model, seed: int = 0) -> dict:
         from ..policies.build import make_observation

@@ -114,6 +114,9 @@ class PI05Adapter(VLAAdapter):
     # replayed for every Euler step. The latency protocol uses two cameras at 224 px and 200
     # language tokens.
     compile_targets = (("model", "embed_prefix"), (BACKBONE, "forward"), ("model", "denoise_step"))
+    # --compile-scope whole: lerobot's own choice, one graph for the whole call (no eager code
+    # between the components; longer to compile)
+    compile_targets_whole = (("model", "sample_actions"),)
     latency_build = {"cameras": ("base_0_rgb", "left_wrist_0_rgb")}
 
     def latency_observation(self, model, seed: int = 0) -> dict:

@@ -287,15 +287,17 @@ def _load(adapter, size, device, dtype, seed):
 def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda", seed: int = 0,
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
         compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
-        fp32_matmul: str = "high") -> dict:
+        fp32_matmul: str = "high", compile_scope: str = "components") -> dict:
     """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
     own ``compile_model`` sets, and matters for the float32 parts no arm quantizes (pi0.5 keeps
-    its vision tower and projector in float32)."""
+    its vision tower and projector in float32). ``compile_scope``: "components" compiles the
+    adapter's ``compile_targets``; "whole" its ``compile_targets_whole`` (fewer, larger graphs:
+    no eager code between them, longer compiles)."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
-    from ..qlinear import kernel_reference_agreement, set_backend
+    from ..qlinear import fuse_site_gemms, kernel_reference_agreement, set_backend
     from ..recipe import quantize
 
     proto = _protocol()
@@ -304,7 +306,9 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     dev = torch.device(device)
     dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
     adapter, _ = get_adapter(policy)
-    targets = getattr(adapter, "compile_targets", ())
+    if compile_scope not in ("components", "whole"):
+        raise ValueError(f"compile_scope must be 'components' or 'whole', got {compile_scope!r}")
+    targets = getattr(adapter, "compile_targets" if compile_scope == "components" else "compile_targets_whole", ())
     result = {"policy": policy, "size": size, "device": torch.cuda.get_device_name(0) if dev.type == "cuda" else platform.processor() or "cpu",
               "date": _dt.date.today().isoformat(), "commit": _commit(), "torch": torch.__version__, "dtype": str(dtype),
               "protocol": {**proto, "warmup": warmup, "iterations": iterations},
@@ -312,6 +316,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                       "and r = 1 to build fast (the kernels' work is identical)", "arms": {}}
     precision_before = torch.get_float32_matmul_precision()
     result["float32_matmul_precision"] = fp32_matmul
+    result["compile_scope"] = compile_scope
+    result["compile_targets"] = [target_name(p, m) for p, m in targets]
     for arm in arms:
         if arm not in ARMS:
             raise ValueError(f"unknown arm '{arm}'; arms: {', '.join(ARMS)}")
@@ -339,6 +345,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["build_s"] = rec["load_s"] + rec["quantize_s"]
                 rec["storage"] = res.storage()
                 rec["sites"] = len(res.sites)
+                # deployment layout: one GEMM per site for its consumers (q/k/v, gate/up)
+                rec["fused_site_gemms"] = fuse_site_gemms(model)
                 # correctness gate: at every quantized linear of one observation-to-action call,
                 # the kernel path against the reference path of the same quantized policy on the
                 # same input; the end-to-end difference of the actions is recorded beside it
@@ -504,6 +512,8 @@ def main(argv=None) -> int:
     p.add_argument("--compile-mode", default="reduce-overhead", help="torch.compile mode, or 'none'")
     p.add_argument("--fp32-matmul", default="high", choices=["highest", "high", "medium"],
                    help="torch.set_float32_matmul_precision while arms are compiled and timed")
+    p.add_argument("--compile-scope", default="components", choices=["components", "whole"],
+                   help="compile the adapter's per-component targets, or its whole-call targets")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend ('eager': dynamo only)")
     p.add_argument("--profile-calls", type=int, default=5,
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
@@ -511,6 +521,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
-        fp32_matmul=a.fp32_matmul,
+        fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope,
         profile_calls=a.profile_calls)
     return 0

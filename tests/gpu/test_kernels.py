@@ -357,3 +357,49 @@ def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
         torch.cuda.synchronize()
     names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
     assert sum("prologue" in n for n in names) == 1, [n for n in names if "fq" in n]
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bits):
+    """fuse_site_gemms: one GEMM for a q/k/v site gives each consumer the same bits as its own
+    GEMM, eagerly and under torch.compile (CUDA graphs), where the site costs one prologue and
+    one GEMM launch per call."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from fq.qlinear import QuantLinear, SitePrologue, fuse_site_gemms
+    from fq.transforms import BlockHadamard, Transform
+    d, q = 1024, 2 ** (bits - 1) - 1
+    pro = SitePrologue("blk.qkv", Transform.fold_before(torch.rand(d, generator=rng) + 0.5, BlockHadamard(64)),
+                       bits=bits).to(DEV)
+    mods = [QuantLinear(f"c{i}", torch.randint(-q, q + 1, (n, d), generator=rng, dtype=torch.int8),
+                        torch.rand(n, generator=rng) * 1e-2 + 1e-3, None if i == 1 else torch.randn(n, generator=rng),
+                        bits, pro, torch.bfloat16).to(DEV) for i, n in enumerate((1024, 256, 256))]
+
+    def f(x):
+        return [m(x) for m in mods]
+    for m_tokens in (50, 300):
+        x = _rand_x(rng, m_tokens, d, torch.bfloat16).to(DEV)
+        pro.clear_cache()
+        separate = f(x)
+        if "gemm" not in pro._modules:
+            assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
+        pro.clear_cache()
+        fused = f(x)
+        for a, b in zip(fused, separate):
+            assert torch.equal(a, b)
+    torch._dynamo.reset()
+    g = torch.compile(f, mode="reduce-overhead")
+    for _ in range(3):
+        torch.compiler.cudagraph_mark_step_begin()
+        got = g(x)
+    for a, b in zip(got, separate):
+        assert torch.equal(a, b)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        torch.compiler.cudagraph_mark_step_begin()
+        g(x)
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    fq_names = [n for n in names if "fqk" in n or "prologue" in n]
+    assert sum("prologue" in n for n in names) == 1, fq_names
+    assert sum("prologue" not in n for n in fq_names) == 1, fq_names
