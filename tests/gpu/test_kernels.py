@@ -377,16 +377,13 @@ def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bi
 
     def f(x):
         return [m(x) for m in mods]
-    for m_tokens in (50, 300):
-        x = _rand_x(rng, m_tokens, d, torch.bfloat16).to(DEV)
-        pro.clear_cache()
-        separate = f(x)
-        if "gemm" not in pro._modules:
-            assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
-        pro.clear_cache()
-        fused = f(x)
-        for a, b in zip(fused, separate):
+    xs = [_rand_x(rng, m_tokens, d, torch.bfloat16).to(DEV) for m_tokens in (50, 300)]  # small-M and wgmma
+    separate = [f(x) for x in xs]
+    assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
+    for x, sep in zip(xs, separate):
+        for a, b in zip(f(x), sep):
             assert torch.equal(a, b)
+    x, separate = xs[-1], separate[-1]
     torch._dynamo.reset()
     g = torch.compile(f, mode="reduce-overhead")
     for _ in range(3):
