@@ -199,9 +199,9 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             if M >= 64 and cc == (9, 0):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)):
                     cfgs.append((3, wgm, wgn, bn))
+                    cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (W8: same as 3)
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
-                    cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (W8: same as 3)
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
