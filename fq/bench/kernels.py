@@ -206,6 +206,8 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 for kind, p0, p1, p2 in cfgs:
+                    if kind == 7 and bits == 8:  # nothing to unpack: kind 3's kernel
+                        continue
                     it = [0]
 
                     def fn(kind=kind, p0=p0, p1=p1, p2=p2, C=C, D=D, Ws=Ws, bits=bits):
