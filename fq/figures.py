@@ -219,6 +219,32 @@ def grouped_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | 
     return ch.properties(title=title) if title else ch
 
 
+def stacked_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | None = None, title: str = "",
+                 y_title: str | None = None, x_order: Sequence[str] | None = None,
+                 color_order: Sequence[str] | None = None, width: int = 220, height: int = 180,
+                 total_fmt: str = ".1f") -> alt.Chart:
+    """One bar per ``x`` made of its ``color`` parts (e.g. an arm's latency by component), the
+    total printed above each bar; optional facets by ``column`` with their own y scales."""
+    corder = list(color_order) if color_order is not None else list(dict.fromkeys(df[color]))
+    xorder = list(x_order) if x_order is not None else list(dict.fromkeys(df[x]))
+    xs = alt.X(f"{x}:N", sort=xorder, title=None,
+               axis=alt.Axis(labelAngle=0 if df[x].astype(str).str.len().max() < 12 else -30, labelLimit=220))
+    bars = alt.Chart(df).mark_bar().encode(
+        x=xs, y=alt.Y(f"sum({y}):Q", title=y_title or y, stack="zero"),
+        color=alt.Color(f"{color}:N", sort=corder, scale=alt.Scale(domain=corder, scheme="tableau10"), title=None,
+                        legend=alt.Legend(orient="bottom", columns=2)),
+        order=alt.Order("_part:Q"), tooltip=[alt.Tooltip(c) for c in df.columns if c != "_part"])
+    totals = alt.Chart(df).mark_text(dy=-4, fontSize=8, baseline="bottom", color="#333").encode(
+        x=xs, y=alt.Y(f"sum({y}):Q"), text=alt.Text(f"sum({y}):Q", format=total_fmt))
+    data = df.assign(_part=df[color].map({c: i for i, c in enumerate(corder)}))
+    ch = alt.layer(bars, totals, data=data).properties(width=width, height=height)
+    if column:
+        ch = ch.facet(column=alt.Column(f"{column}:N", title=None, sort=list(dict.fromkeys(df[column])),
+                                        header=alt.Header(labelFontSize=11, labelFontWeight="bold")))
+        ch = ch.resolve_scale(y="independent")
+    return ch.properties(title=title) if title else ch
+
+
 def paper_vs_here(df: pd.DataFrame, *, x: str, y: str = "value", source: str = "source", color: str | None = None,
                   column: str | None = None, title: str = "", y_title: str | None = None, fmt: str = ".1f",
                   width: int = 240, height: int = 180, log: bool = False, y_domain=None,

@@ -139,13 +139,26 @@ paper_lat = [{"platform": "paper: Orin, GR00T N1.7", "method": ARM_LABEL[a], "so
                             ("fq_w4a4", "text_latency.orin.n1_7.fq_w4a4_ms"),
                             ("fq_w4a4_od8", "text_latency.orin.n1_7.fq_w4a4_od_int8_ms"))]
 bench_files = sorted(Path(f) for f in glob.glob(str(root / BENCH_GLOB)))
-here_lat, bench_rows = [], []
-for f in bench_files:
-    doc = json.loads(f.read_text())
+docs = [(f, json.loads(f.read_text())) for f in bench_files]
+# the chart shows the newest complete run per (policy, device, size); the table lists every file
+latest = {}
+for f, doc in sorted(docs, key=lambda fd: (fd[1].get("date", ""), not fd[1].get("partial", False))):
+    latest[(doc.get("policy"), doc.get("device"), doc.get("size"))] = (f, doc)
+here_lat, bench_rows, comp_rows = [], [], []
+for f, doc in docs:
+    shown = latest[(doc.get("policy"), doc.get("device"), doc.get("size"))][0] == f
     for arm, r in doc.get("arms", {}).items():
         if "median_ms" in r:
-            here_lat.append({"platform": f"here: {doc.get('device')}, {doc.get('policy')} ({doc.get('size')})",
-                             "method": ARM_LABEL.get(arm, arm), "source": "here", "ms": r["median_ms"]})
+            platform = f"here: {doc.get('device')}, {doc.get('policy')} ({doc.get('size')}, {doc.get('date')})"
+            if shown:
+                here_lat.append({"platform": platform, "method": ARM_LABEL.get(arm, arm), "source": "here",
+                                 "ms": r["median_ms"]})
+                for name, c in (r.get("components") or {}).items():
+                    comp_rows.append({"run": platform, "arm": ARM_LABEL.get(arm, arm),
+                                      "component": ".".join(name.split(".")[-2:]), "ms": c["ms_per_obs"]})
+                if "components_rest_ms" in r:
+                    comp_rows.append({"run": platform, "arm": ARM_LABEL.get(arm, arm),
+                                      "component": "between components", "ms": max(r["components_rest_ms"], 0.0)})
             bench_rows.append({"file": f.name, "policy": doc.get("policy"), "device": doc.get("device"), "arm": arm,
                                "median ms": r["median_ms"], "x eager": r.get("speedup_vs_eager"),
                                "x compiled float": r.get("speedup_vs_compiled"),
@@ -170,6 +183,23 @@ latency_chart = figures.grouped_bars(lat, x="method", y="ms", color="method", co
                                      title="Latency at batch 1 (paper: TensorRT on Orin; here: the kit's kernels, if run)")
 figures.save(latency_chart, "fig_latency", png=PNG_PREVIEW)
 latency_chart
+
+# %% [markdown]
+# Where each arm's time goes (the benchmark's profiling pass: CUDA-event time around each
+# compile target per observation-to-action call, and the eager code between them).
+
+# %%
+if comp_rows:
+    comp = pd.DataFrame(comp_rows)
+    components_chart = figures.stacked_bars(comp, x="arm", y="ms", color="component", column="run",
+                                            x_order=[a for a in ARM_LABEL.values() if a in set(comp["arm"])],
+                                            y_title="ms per observation-to-action call", width=240, height=190,
+                                            title="Latency by component (here, GPU tier)")
+    figures.save(components_chart, "fig_latency_components", png=PNG_PREVIEW)
+    display(comp.pivot_table(index="component", columns=["run", "arm"], values="ms").round(2))
+    display(components_chart)
+else:
+    print("not run here: no component breakdown in the recorded benchmark results")
 
 # %% [markdown]
 # ## GEMM level: the kit's kernels against cuBLAS BF16 at the policies' shapes

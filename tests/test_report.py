@@ -177,6 +177,18 @@ def test_figures_save_svg_and_pdf(run_dir):
     assert paths["svg"].parent == Path(report.run_dir()).parent / "fig"
 
 
+def test_stacked_bars_print_each_total_and_keep_the_part_order():
+    df = pd.DataFrame({"run": ["r"] * 4, "arm": ["eager", "eager", "W4A4", "W4A4"],
+                       "component": ["prefix", "steps", "prefix", "steps"], "ms": [1.3, 2.5, 0.5, 0.75]})
+    ch = figures.stacked_bars(df, x="arm", y="ms", color="component", column="run", color_order=["steps", "prefix"],
+                              total_fmt=".2f")
+    svg = figures.to_svg(ch)
+    assert "3.80" in svg and "1.25" in svg  # the two totals (no part is labelled)
+    spec = ch.to_dict()
+    parts = {row["component"]: row["_part"] for row in spec["datasets"][next(iter(spec["datasets"]))]}
+    assert parts == {"steps": 0, "prefix": 1}
+
+
 def test_method_colours_are_fixed():
     s = figures.method_scale(["FQ W4A4", "something", "BF16 PyTorch"])
     assert s.range[0] == figures.METHOD_COLORS["FQ W4A4"] and s.range[2] == figures.METHOD_COLORS["BF16 PyTorch"]
