@@ -27,6 +27,23 @@ from .compile_passes import install as _install_compile_pass
 BACKENDS = ("auto", "reference", "kernel")
 
 
+def _integer_gemm(owner: nn.Module, codes: torch.Tensor, delta: torch.Tensor, use_kernel: bool,
+                  out_dtype: torch.dtype, unpacked) -> torch.Tensor:
+    """Eq. (integer) on ``owner``'s weights (``weight_codes``, ``weight_scale``, ``bias``,
+    ``bits``) for codes [..., d]: the fq kernel, or the reference on ``unpacked()`` codes.
+    Returns [M, n] (float32 on the reference path, ``out_dtype`` from the kernel)."""
+    flat, d = codes.reshape(-1, owner.in_features), delta.reshape(-1)
+    if not use_kernel:
+        return integer_linear(flat, d, unpacked(), owner.weight_scale.to(d.dtype), owner.bias)
+    from . import kernels
+    op = "w4a4_linear" if owner.bits == 4 else "w8a8_linear"
+    if not owner._op_checked:
+        kernels.require(op)
+        owner._op_checked = True
+    out = out_dtype if out_dtype in (torch.bfloat16, torch.float16, torch.float32) else None
+    return getattr(kernels, op)(flat, d, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
+
+
 class SitePrologue(nn.Module):
     def __init__(self, site: str, transform: Transform, bits: int, clip_ratio: float = 1.0,
                  granularity: str = "token", static_delta: float | None = None, backend: str = "auto"):
@@ -161,18 +178,7 @@ class QuantLinear(nn.Module):
             n0, n1 = gemm.columns[self.name]
             y = gemm(codes, delta, self.prologue._use_kernel(x), x.dtype)[..., n0:n1]
             return y.to(x.dtype if x.dtype.is_floating_point else torch.float32)
-        if self.prologue._use_kernel(x):
-            from . import kernels
-            op = "w4a4_linear" if self.bits == 4 else "w8a8_linear"
-            if not self._op_checked:
-                kernels.require(op)
-                self._op_checked = True
-            out = x.dtype if x.dtype in (torch.bfloat16, torch.float16, torch.float32) else None
-            y = getattr(kernels, op)(codes.reshape(-1, self.in_features), delta.reshape(-1), self.weight_codes,
-                                     self.weight_scale, self.bias, out_dtype=out)
-        else:
-            y = integer_linear(codes.reshape(-1, self.in_features), delta.reshape(-1), self.codes(),
-                               self.weight_scale.to(delta.dtype), self.bias)
+        y = _integer_gemm(self, codes, delta, self.prologue._use_kernel(x), x.dtype, self.codes)
         out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
         return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
 
@@ -233,23 +239,17 @@ class SiteGemm(nn.Module):
         if (not compiling and self._cache is not None and self._cache[0] is codes
                 and self._cache[1] == codes._version and self._cache[2] == (use_kernel, out_dtype)):
             return self._cache[3]
-        flat, d = codes.reshape(-1, self.in_features), delta.reshape(-1)
-        if use_kernel:
-            from . import kernels
-            op = "w4a4_linear" if self.bits == 4 else "w8a8_linear"
-            if not self._op_checked:
-                kernels.require(op)
-                self._op_checked = True
-            out = out_dtype if out_dtype in (torch.bfloat16, torch.float16, torch.float32) else None
-            y = getattr(kernels, op)(flat, d, self.weight_codes, self.weight_scale, self.bias, out_dtype=out)
-        else:
-            if self._unpacked is None or self._unpacked.device != self.weight_codes.device:
-                self._unpacked = unpack_int4(self.weight_codes) if self.bits == 4 else self.weight_codes
-            y = integer_linear(flat, d, self._unpacked, self.weight_scale.to(d.dtype), self.bias)
+        y = _integer_gemm(self, codes, delta, use_kernel, out_dtype, self._codes)
         y = y.reshape(*codes.shape[:-1], self.out_features)
         if not compiling:
             self._cache = (codes, codes._version, (use_kernel, out_dtype), y)
         return y
+
+    def _codes(self) -> torch.Tensor:
+        """The stacked weight codes unpacked to int8 (cached: the reference path)."""
+        if self._unpacked is None or self._unpacked.device != self.weight_codes.device:
+            self._unpacked = unpack_int4(self.weight_codes) if self.bits == 4 else self.weight_codes
+        return self._unpacked
 
     def extra_repr(self) -> str:
         return f"bits={self.bits}, in={self.in_features}, columns={self.columns}"
