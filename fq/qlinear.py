@@ -182,12 +182,12 @@ class QuantLinear(nn.Module):
         out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
         return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
 
-    def reference(self, x: torch.Tensor) -> torch.Tensor:
+    def reference(self, x: torch.Tensor, quantized: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """This consumer's output by the fq reference path (eq. integer on the reference codes),
-        whatever the backend; caches nothing (the unpacked weight codes are dropped after use)."""
-        codes, delta = self.prologue.reference(x)
-        y = integer_linear(codes.reshape(-1, self.in_features), delta.reshape(-1), self.codes(cache=False),
-                           self.weight_scale.to(delta.dtype), self.bias)
+        whatever the backend; caches nothing (the unpacked weight codes are dropped after use).
+        ``quantized``: the site's reference ``(codes, delta)`` for x when the caller has them."""
+        codes, delta = self.prologue.reference(x) if quantized is None else quantized
+        y = _integer_gemm(self, codes, delta, False, x.dtype, lambda: self.codes(cache=False))
         out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
         return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
 
@@ -334,11 +334,15 @@ class FoldedLinear(nn.Module):
 
 
 def set_backend(model: nn.Module, backend: str) -> int:
-    """Switch every quantized module of ``model`` to ``backend``; returns how many were switched."""
+    """Switch every quantized module of ``model`` to ``backend``; returns how many were switched.
+    Every cache derived for the previous backend goes with it: the prologues' codes and the
+    unpacked int8 weight codes the reference path keeps (twice the INT4 weight bytes)."""
     if backend not in BACKENDS:
         raise SiteError(f"backend must be one of {BACKENDS}, got {backend!r}")
     n = 0
     for m in model.modules():
+        if isinstance(m, (QuantLinear, SiteGemm)):
+            m._unpacked = None
         if isinstance(m, (SitePrologue, WeightOnlyLinear)):
             m.backend = backend
             if isinstance(m, SitePrologue):
@@ -362,8 +366,8 @@ def kernel_reference_agreement(model: nn.Module, run, rel_tol: float = 2.0 ** -8
         x = args[0]
         with torch.no_grad():
             ck, _ = mod.prologue(x)  # the codes this call used (the prologue's cache)
-            cr, _ = mod.prologue.reference(x)
-            ref = mod.reference(x)
+            cr, dr = mod.prologue.reference(x)
+            ref = mod.reference(x, (cr, dr))
             rel = float((out.float() - ref.float()).norm() / ref.float().norm().clamp_min(1e-30))
         stats["calls"] += 1
         stats["codes"] += ck.numel()

@@ -199,7 +199,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             if M >= 64 and cc == (9, 0):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)):
                     cfgs.append((3, wgm, wgn, bn))
-                    cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (W8: same as 3)
+                    cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (INT4 only)
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
@@ -360,8 +360,8 @@ def main(argv=None) -> int:
     w4a16 = [] if args.no_w4a16 else w4a16_rows(bw)
     tg = targets(rows)
     date = _dt.date.today().isoformat()
-    from .policy import _commit
-    res = {"device": props.name, "date": date, "commit": _commit(), "sms": props.multi_processor_count,
+    from ..report import checkout_commit
+    res = {"device": props.name, "date": date, "commit": checkout_commit(), "sms": props.multi_processor_count,
            "torch": torch.__version__,
            "kernels": kernels.build_info(), "copy_TBps": bw, "int8_TOPS": rate,
            "method": "CUDA graph of 60 calls, median of 7 replays, 6 weight copies rotated", "rows": rows,

@@ -23,15 +23,15 @@ import gc
 import contextlib
 import datetime as _dt
 import json
-import os
 import platform
 import statistics
-import subprocess
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import torch
+
+from ..report import checkout_commit
 
 ARMS = ("eager_bf16", "compiled_bf16", "fq_w8a8", "fq_w4a4", "fq_w4a4_od8")
 PRESET_OF = {"fq_w8a8": "fq_w8a8", "fq_w4a4": "fq_w4a4", "fq_w4a4_od8": "fq_w4a4_od8"}
@@ -50,17 +50,6 @@ def _protocol() -> dict:
     except (OSError, ValueError):
         pass
     return out
-
-
-def _commit() -> str | None:
-    """The checkout's commit; FQ_COMMIT names it where the copy has no git history (a device)."""
-    if os.environ.get("FQ_COMMIT"):
-        return os.environ["FQ_COMMIT"]
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return None
 
 
 def _percentile(xs: list[float], q: float) -> float:
@@ -310,7 +299,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         raise ValueError(f"compile_scope must be 'components' or 'whole', got {compile_scope!r}")
     targets = getattr(adapter, "compile_targets" if compile_scope == "components" else "compile_targets_whole", ())
     result = {"policy": policy, "size": size, "device": torch.cuda.get_device_name(0) if dev.type == "cuda" else platform.processor() or "cpu",
-              "date": _dt.date.today().isoformat(), "commit": _commit(), "torch": torch.__version__, "dtype": str(dtype),
+              "date": _dt.date.today().isoformat(), "commit": checkout_commit(), "torch": torch.__version__, "dtype": str(dtype),
               "protocol": {**proto, "warmup": warmup, "iterations": iterations},
               "note": "seeded random weights: timing does not depend on trained values; quantized arms use RTN codes "
                       "and r = 1 to build fast (the kernels' work is identical)", "arms": {}}
@@ -357,9 +346,6 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 set_backend(model, "auto")
                 out = sample_actions(model, obs, noise).float()
                 rec["gate"]["actions_rel_l2"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
-                for m in model.modules():  # the reference run cached unpacked weight codes
-                    if hasattr(m, "_unpacked"):
-                        m._unpacked = None
             if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
                 rec["prepared"] = adapter.latency_prepare(model)
             torch.set_float32_matmul_precision(fp32_matmul)

@@ -105,8 +105,9 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // native s4 MMA, 3 wgmma (sm_90a), 4 wgmma with 2-CTA clusters sharing the weight tile (multicast),
 // 5 small-M kernel with the activations resident in shared memory (p2: CTAs, 0 = one wave), 6 the
 // same with the native s4 MMA (tests of the sm_8x path), 8 kind 5 with a ring twice as deep.
-// 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Kinds 4, 5 and 7 are not
-// chosen by auto dispatch until measured on a GPU (docs/kernels.md). p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
+// 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Auto dispatch uses kinds 1
+// and 3; the others are chosen explicitly until a sweep shows where they win (docs/kernels.md).
+// p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
 // Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
 // Small M: 32-row CTAs (wr = 2) by default; 64-row CTAs (wr = 4) where the grid has rows to spare
 // (wide N) or K is long (fewer activation re-reads per weight byte, split-K fills the machine).
