@@ -359,7 +359,7 @@ def kernel_reference_agreement(model: nn.Module, run, rel_tol: float = 2.0 ** -8
     relative L2 (default one bf16 unit in the last place: both sides round once to the output
     dtype). Checking each site on its own input keeps the chaotic growth of 4-bit rounding
     flips through many layers out of the verdict."""
-    stats = {"sites": 0, "calls": 0, "codes": 0, "codes_equal": 0, "worst_rel_l2": 0.0, "worst_site": None}
+    stats = {"consumers": 0, "calls": 0, "codes": 0, "codes_equal": 0, "worst_rel_l2": 0.0, "worst_consumer": None}
     hooks = []
 
     def check(mod: QuantLinear, args, out):
@@ -373,7 +373,7 @@ def kernel_reference_agreement(model: nn.Module, run, rel_tol: float = 2.0 ** -8
         stats["codes"] += ck.numel()
         stats["codes_equal"] += int((ck.to(torch.int16) == cr.to(torch.int16)).sum())
         if rel >= stats["worst_rel_l2"]:
-            stats["worst_rel_l2"], stats["worst_site"] = rel, mod.name
+            stats["worst_rel_l2"], stats["worst_consumer"] = rel, mod.name
 
     seen = set()
     for m in model.modules():
@@ -385,7 +385,7 @@ def kernel_reference_agreement(model: nn.Module, run, rel_tol: float = 2.0 ** -8
     finally:
         for h in hooks:
             h.remove()
-    stats["sites"] = len(seen)
+    stats["consumers"] = len(seen)
     stats["code_agreement"] = stats["codes_equal"] / max(stats["codes"], 1)
     stats["rel_tol"] = rel_tol
     stats["pass"] = bool(stats["calls"] > 0 and stats["worst_rel_l2"] <= rel_tol

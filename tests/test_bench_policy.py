@@ -161,7 +161,7 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
     assert arms["fq_w4a4"]["gate"]["pass"]  # on CPU both paths are the reference: identical
     gate = arms["fq_w4a4"]["gate"]
     assert gate["worst_rel_l2"] == 0.0 and gate["code_agreement"] == 1.0 and gate["actions_rel_l2"] == 0.0
-    assert gate["sites"] > 0 and gate["calls"] >= gate["sites"]
+    assert gate["consumers"] > 0 and gate["calls"] >= gate["consumers"]
     assert arms["fq_w4a4"]["storage"]["ratio_to_bf16"] < 0.35
     saved = json.loads(open(res["written"]).read())
     assert saved["policy"] == policy and saved["commit"] is not None

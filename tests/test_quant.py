@@ -183,13 +183,13 @@ def test_kernel_reference_gate_passes_the_reference_and_catches_a_wrong_consumer
     x = torch.randn(9, 128, generator=rng)
     run = lambda: [m(x) for m in model]  # noqa: E731
     ok = kernel_reference_agreement(model, run)
-    assert ok["pass"] and ok["sites"] == 2 and ok["calls"] == 2
+    assert ok["pass"] and ok["consumers"] == 2 and ok["calls"] == 2
     assert ok["worst_rel_l2"] == 0.0 and ok["code_agreement"] == 1.0
     # an output off by 1% at one consumer (as a kernel bug would be) fails the gate, named
     wrong = model[1]
     wrong.register_forward_hook(lambda mod, args, out: out * 1.01)
     bad = kernel_reference_agreement(model, run)
-    assert not bad["pass"] and bad["worst_site"] == "up"
+    assert not bad["pass"] and bad["worst_consumer"] == "up"
     assert bad["worst_rel_l2"] == pytest.approx(0.01, rel=1e-3)
 
 
