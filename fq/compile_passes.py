@@ -18,11 +18,17 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Any
 
+import operator
+
 import torch
 
 
 def _pure(target: Any) -> bool:
-    """A functional, deterministic operator: safe to compute once for identical arguments."""
+    """A functional, deterministic operator: safe to compute once for identical arguments.
+    ``operator.getitem`` counts: it picks an output of a multi-output node (the prologue's codes
+    and delta), and unless those picks are merged too, the calls that read them stay apart."""
+    if target is operator.getitem:
+        return True
     if not isinstance(target, torch._ops.OpOverload):
         return False
     if torch.Tag.nondeterministic_seeded in target.tags or torch.Tag.nondeterministic_bitwise in target.tags:

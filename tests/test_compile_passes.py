@@ -85,3 +85,44 @@ def test_pass_merges_repeated_views_and_ops():
     x = torch.randn(2, 2, 6)
     a, b = gm(x)
     assert torch.equal(a, b) and torch.equal(a, h(x)[0])
+
+
+GEMMS = {"n": 0}
+
+
+@torch.library.custom_op("fqtest::gemm", mutates_args=())
+def _gemm(codes: torch.Tensor, d: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    GEMMS["n"] += 1
+    return (codes.float() @ w) * d[:, None]
+
+
+@_gemm.register_fake
+def _(codes, d, w):
+    return codes.new_empty((codes.shape[0], w.shape[1]), dtype=torch.float32)
+
+
+def _three_consumers_one_gemm(x, w, cols):
+    """Three consumers of one site whose GEMM is stacked (fq.qlinear.SiteGemm): each quantizes
+    its input, runs the stacked GEMM on the codes and delta it picked, and keeps its columns."""
+    outs = []
+    for n0, n1 in cols:
+        c, d = torch.ops.fqtest.pro(x.reshape(-1, x.shape[-1]))
+        outs.append(torch.ops.fqtest.gemm(c, d, w)[:, n0:n1])
+    return outs
+
+
+def test_compiled_site_runs_its_stacked_gemm_once(rng):
+    """The GEMM reads the prologue's outputs through getitem nodes; unless those are merged as
+    well, the three identical GEMM calls stay three (seen on the H100: each consumer ran the
+    whole stacked GEMM)."""
+    x = torch.randn(6, 16, generator=rng)
+    w = torch.randn(16, 12, generator=rng)
+    cols = ((0, 8), (8, 10), (10, 12))
+    torch._dynamo.reset()
+    f = torch.compile(_three_consumers_one_gemm, backend="inductor")
+    f(x, w, cols)
+    CALLS["n"] = GEMMS["n"] = 0
+    got = f(x, w, cols)
+    assert (CALLS["n"], GEMMS["n"]) == (1, 1)
+    for a, b in zip(got, _three_consumers_one_gemm(x, w, cols)):
+        torch.testing.assert_close(a, b)
