@@ -154,6 +154,11 @@ class QuantLinear(nn.Module):
         self.register_buffer("weight_scale", scales.detach().to(torch.float32).clone())
         self.register_buffer("bias", None if bias is None else bias.detach().to(torch.float32).clone())
         self.prologue = prologue
+        # this consumer's output columns in its site's stacked GEMM (set by fuse_site_gemms). The
+        # consumer holds them, not a lookup by name: compiled layers that share code (a graph
+        # break in every decoder layer) would otherwise be guarded on each layer's name and
+        # recompiled per layer.
+        self.columns: tuple[int, int] | None = None
         self._unpacked: torch.Tensor | None = None
         self._op_checked = False
         # Callers that read ``proj.weight.dtype`` / ``.device`` (lerobot's pi0.5 does) see the
@@ -174,8 +179,8 @@ class QuantLinear(nn.Module):
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {self.in_features}")
         codes, delta = self.prologue(x)
         gemm = self.prologue._modules.get("gemm")
-        if gemm is not None and self.name in gemm.columns:
-            n0, n1 = gemm.columns[self.name]
+        if gemm is not None and self.columns is not None:
+            n0, n1 = self.columns
             y = gemm(codes, delta, self.prologue._use_kernel(x), x.dtype)[..., n0:n1]
             return y.to(x.dtype if x.dtype.is_floating_point else torch.float32)
         y = _integer_gemm(self, codes, delta, self.prologue._use_kernel(x), x.dtype, self.codes)
@@ -272,6 +277,7 @@ def fuse_site_gemms(model: nn.Module) -> int:
         gemm = SiteGemm(consumers)
         for c in consumers:
             n0, n1 = gemm.columns[c.name]
+            c.columns = (n0, n1)
             c.weight_codes = gemm.weight_codes[n0:n1]
             c.weight_scale = gemm.weight_scale[n0:n1]
             if c.bias is not None:

@@ -209,7 +209,35 @@ def test_site_gemm_gives_each_consumer_the_same_bits_from_one_gemm(rng):
         assert a.shape == b.shape and torch.equal(a, b)
     y_all = gemm._cache[3]
     assert after[1].data_ptr() == y_all[..., 48:].data_ptr()  # one GEMM served both consumers
+    assert (model[0].columns, model[1].columns) == ((0, 48), (48, 96))
     with pytest.raises(SiteError, match="cannot share one GEMM"):
         from fq.qlinear import SiteGemm
         other = _two_consumer_model(rng)
         SiteGemm([model[0], other[1]])
+
+
+def test_fused_layers_sharing_code_compile_once(rng):
+    """Two layers of one kind (the same forward code, a graph break inside, as in transformers'
+    decoder layers) compile to one graph: nothing a fused consumer reads is per-layer (its name
+    was, and GR00T's backbone recompiled per layer until Dynamo's limit)."""
+    from fq.qlinear import fuse_site_gemms
+    layers = []
+    for i in range(2):
+        layer = _two_consumer_model(rng)
+        for m in layer:
+            m.name = f"layers.{i}.{m.name}"
+        fuse_site_gemms(layer)
+        layers.append(layer)
+
+    def layer_forward(layer, x):
+        y = layer[0](x)
+        torch._dynamo.graph_break()  # what makes each layer's code a frame of its own
+        return y * layer[1](x)
+
+    torch._dynamo.reset()
+    f = torch.compile(layer_forward, backend="eager")
+    x = torch.randn(5, 128, generator=rng)
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        outs = [f(layer, x) for layer in layers]  # a recompile for the second layer raises
+    for layer, out in zip(layers, outs):
+        assert torch.equal(out, layer_forward(layer, x))
