@@ -14,7 +14,8 @@ GEMM_NAMES = ["sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64_warpg
 ATTENTION_NAMES = ["void pytorch_flash::flash_fwd_kernel<Flash_fwd_kernel_traits<64, 128, 64, 4>>(Flash_fwd_params)",
                    "fmha_cutlassF_bf16_aligned_64x64_rf_sm80(PyTorchMemEffAttention::AttentionKernel<bf16>::Params)",
                    "void at::native::(anonymous namespace)::cunn_SoftMaxForward<4, float, float, float>(...)"]
-OTHER_NAMES = ["triton_poi_fused_add_mul_0", "Memcpy HtoD (Pageable -> Device)",
+OTHER_NAMES = ["triton_poi_fused_add_mul_0", "triton_poi_fused_gelu_mul_prologue_slice_view_9",
+               "Memcpy HtoD (Pageable -> Device)",
                "void at::native::vectorized_elementwise_kernel<4, at::native::CUDAFunctor_add<float>>(...)"]
 
 
@@ -47,7 +48,7 @@ def test_kernel_categories():
                        (OTHER_NAMES, "other")):
         assert [kernel_category(n) for n in names] == [cat] * len(names), names
     kernels = [(FQ_NAMES[0], 10.0), (FQ_NAMES[0], 10.0), (FQ_NAMES[1], 30.0), (GEMM_NAMES[0], 100.0),
-               (ATTENTION_NAMES[0], 40.0), (OTHER_NAMES[1], 6.0)]
+               (ATTENTION_NAMES[0], 40.0), (OTHER_NAMES[1], 6.0)]  # OTHER_NAMES[1]: not a prologue
     s = summarize_kernels(kernels, calls=2)
     assert s["ms"] == pytest.approx({"fq_kernels": 0.025, "float_gemm": 0.05, "attention": 0.02, "other": 0.003})
     assert s["launches"] == {"fq_kernels": 1.5, "float_gemm": 0.5, "attention": 0.5, "other": 0.5}

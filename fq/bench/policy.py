@@ -115,10 +115,13 @@ def compile_model(model, targets, mode: str, backend: str = "inductor") -> None:
 # --------------------------------------------------------------------------------------------
 
 _MISSING = object()
-FQ_KERNEL_NAMES = ("prologue_kernel", "skinny", "wgmma_kernel", "w4a16")
+FQ_KERNEL_NAMES = ("prologue_kernel", "skinny_kernel", "wgmma_kernel", "w4a16")
 # first match wins: fq before float GEMM (fq kernel signatures name GemmArgs), attention before
-# float GEMM (memory-efficient attention kernels are CUTLASS kernels)
-KERNEL_CATEGORIES = (("fq_kernels", ("fq",) + FQ_KERNEL_NAMES),
+# float GEMM (memory-efficient attention kernels are CUTLASS kernels). The fq kernels live in the
+# fqk namespace; Inductor names its Triton kernels after the nodes they fuse, so an elementwise
+# kernel that reads a prologue's or a GEMM's output can be called "...fused_..._prologue_..."
+# and must not count as an fq kernel (nor as a prologue launch).
+KERNEL_CATEGORIES = (("fq_kernels", ("fqk::",) + FQ_KERNEL_NAMES),
                      ("attention", ("flash", "attention", "softmax", "sdpa", "fmha")),
                      ("float_gemm", ("gemm", "gemv", "cutlass", "xmma", "sm90")))
 
@@ -218,7 +221,7 @@ def summarize_kernels(kernels, calls: int = 1, top_n: int = 15) -> dict:
         c = kernel_category(name)
         ms[c] += us / 1e3 / calls
         launches[c] += 1
-        prologue += "prologue" in name.lower()
+        prologue += c == "fq_kernels" and "prologue_kernel" in name
         e = by_name.setdefault(name[:120], [0, 0.0])
         e[0] += 1
         e[1] += us / 1e3 / calls
