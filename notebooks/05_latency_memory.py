@@ -140,9 +140,11 @@ paper_lat = [{"platform": "paper: Orin, GR00T N1.7", "method": ARM_LABEL[a], "so
                             ("fq_w4a4_od8", "text_latency.orin.n1_7.fq_w4a4_od_int8_ms"))]
 bench_files = sorted(Path(f) for f in glob.glob(str(root / BENCH_GLOB)))
 docs = [(f, json.loads(f.read_text())) for f in bench_files]
-# the chart shows the newest complete run per (policy, device, size); the table lists every file
+# the chart shows the newest complete run per (policy, device, size), the one with most arms on
+# its day; the table lists every file
 latest = {}
-for f, doc in sorted(docs, key=lambda fd: (fd[1].get("date", ""), not fd[1].get("partial", False))):
+for f, doc in sorted(docs, key=lambda fd: (fd[1].get("date", ""), not fd[1].get("partial", False),
+                                           sum("median_ms" in r for r in fd[1].get("arms", {}).values()))):
     latest[(doc.get("policy"), doc.get("device"), doc.get("size"))] = (f, doc)
 here_lat, bench_rows, comp_rows = [], [], []
 for f, doc in docs:
@@ -166,8 +168,9 @@ for f, doc in docs:
 if bench_rows:
     print(f"{len(bench_files)} recorded benchmark file(s); torch.compile BF16 stands in for the float TensorRT engine")
     bench = pd.DataFrame(bench_rows)
-    for (pol, dev), g in bench.groupby(["policy", "device"]):
-        sp = g.set_index("arm")["x compiled float"].get("fq_w4a4")
+    for _, doc in latest.values():
+        pol, dev = doc.get("policy"), doc.get("device")
+        sp = doc.get("arms", {}).get("fq_w4a4", {}).get("speedup_vs_compiled")
         if sp is not None and sp == sp:
             report.record_analogue(f"latency.{pol}.{str(dev).replace(' ', '_')}.w4a4_over_compiled_bf16", sp,
                                    model=f"{pol} (random weights) on {dev}",
@@ -209,9 +212,13 @@ else:
 
 # %%
 kfiles = sorted(Path(f) for f in glob.glob(str(root / KERNEL_BENCH_GLOB)))
-krows = []
+newest_kernels = {}  # the newest run per device
 for f in kfiles:
     doc = json.loads(f.read_text())
+    if doc.get("date", "") >= newest_kernels.get(doc.get("device"), {}).get("date", ""):
+        newest_kernels[doc.get("device")] = doc
+krows = []
+for doc in newest_kernels.values():
     for r in doc.get("rows", []):
         if r.get("M") == KERNEL_M:
             for key, label in (("w4a4_speedup", "FQ W4A4"), ("w8a8_speedup", "FQ W8A8")):
