@@ -262,3 +262,35 @@ def test_policy_bench_whole_compile_scope(policy):
     names = [target_name(p, m) for p, m in adapter.compile_targets_whole]
     assert res["compile_scope"] == "whole" and res["compile_targets"] == names
     assert {k: v["calls_per_obs"] for k, v in r["components"].items()} == dict.fromkeys(names, 1)
+
+
+def test_quantized_gemm_shapes_counts_one_launch_per_fused_site(rng):
+    """A fused gate/up site is one launch of its stacked width per input; an unfused consumer and a
+    weight-only linear are one launch each; the rows are counted per shape over the run."""
+    from fq.bench.policy import quantized_gemm_shapes
+    from fq.qlinear import QuantLinear, SitePrologue, WeightOnlyLinear, fuse_site_gemms
+    from fq.transforms import BlockHadamard, Transform
+    T = Transform.fold_before(torch.rand(128, generator=rng) + 0.5, BlockHadamard(64))
+
+    def codes(n, k):
+        return torch.randint(-7, 8, (n, k), generator=rng, dtype=torch.int8)
+    site = SitePrologue("L0.gateup", T, 4)
+    gate, up = (QuantLinear(n, codes(48, 128), torch.rand(48, generator=rng) + 0.1, None, 4, site) for n in ("g", "u"))
+    down = QuantLinear("d", codes(128, 48), torch.rand(128, generator=rng) + 0.1, None, 8,
+                       SitePrologue("L0.down", Transform.identity(), 8))
+    ada = WeightOnlyLinear("ada", codes(96, 32), torch.rand(96, generator=rng) + 0.1, None)
+    model = torch.nn.ModuleList([gate, up, down, ada])
+    fuse_site_gemms(model)
+
+    def run():
+        for tokens in (5, 5, 3):
+            x = torch.randn(tokens, 128, generator=rng)
+            down(gate(x) * up(x))
+        ada(torch.randn(1, 32, generator=rng))
+    got = quantized_gemm_shapes(model, run)
+    assert got == [{"op": "w4a4", "M": 5, "K": 128, "N": 96, "launches": 2},
+                   {"op": "w8a8", "M": 5, "K": 48, "N": 128, "launches": 2},
+                   {"op": "w4a16", "M": 1, "K": 32, "N": 96, "launches": 1},
+                   {"op": "w4a4", "M": 3, "K": 128, "N": 96, "launches": 1},
+                   {"op": "w8a8", "M": 3, "K": 48, "N": 128, "launches": 1}]
+    assert all(not m._forward_pre_hooks for m in model)  # hooks removed

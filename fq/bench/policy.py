@@ -245,6 +245,52 @@ def profile_kernels(fn, device: torch.device) -> dict:
     return summarize_kernels(kernels)
 
 
+def quantized_gemm_shapes(model, run) -> list[dict]:
+    """The quantized GEMM launches of one ``run()``, by shape: ``{"op", "M", "K", "N", "launches"}``
+    rows, most launches first. A fused site (:func:`fq.qlinear.fuse_site_gemms`) counts one launch
+    of its stacked width per input, however many consumers read it. Recorded per fq arm so the
+    profile's kernel times can be laid against the GEMM benchmark's shapes (kernel names alone do
+    not say which projection ran)."""
+    from ..qlinear import QuantLinear, WeightOnlyLinear
+    counts: dict[tuple, int] = {}
+    seen: set = set()
+    held = []  # inputs stay alive during the run, so an id is never reused for another tensor
+
+    def rows(x):
+        return x.numel() // x.shape[-1]
+
+    def on_quant(mod, args):
+        x = args[0]
+        gemm = mod.prologue._modules.get("gemm")
+        if gemm is not None and mod.columns is not None:
+            key = (id(gemm), id(x), x._version)
+            if key in seen:
+                return
+            seen.add(key)
+            held.append(x)
+            n = gemm.out_features
+        else:
+            n = mod.out_features
+        op = f"w{mod.bits}a{mod.prologue.bits}"
+        k = (op, rows(x), mod.in_features, n)
+        counts[k] = counts.get(k, 0) + 1
+
+    def on_weight_only(mod, args):
+        k = (f"w{mod.bits}a16", rows(args[0]), mod.in_features, mod.out_features)
+        counts[k] = counts.get(k, 0) + 1
+
+    hooks = [m.register_forward_pre_hook(on_quant) for m in model.modules() if isinstance(m, QuantLinear)]
+    hooks += [m.register_forward_pre_hook(on_weight_only) for m in model.modules() if isinstance(m, WeightOnlyLinear)]
+    try:
+        with torch.no_grad():
+            run()
+    finally:
+        for h in hooks:
+            h.remove()
+    return [{"op": op, "M": m, "K": k, "N": n, "launches": c}
+            for (op, m, k, n), c in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))]
+
+
 def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device) -> None:
     """The profiling pass into ``rec``; a failure of any piece goes to rec["components_error"]
     and leaves the arm's timing alone."""
@@ -349,6 +395,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 set_backend(model, "auto")
                 out = sample_actions(model, obs, noise).float()
                 rec["gate"]["actions_rel_l2"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
+                rec["gemm_shapes"] = quantized_gemm_shapes(model, lambda: sample_actions(model, obs, noise))
             if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
                 rec["prepared"] = adapter.latency_prepare(model)
             torch.set_float32_matmul_precision(fp32_matmul)
