@@ -215,7 +215,7 @@ kfiles = sorted(Path(f) for f in glob.glob(str(root / KERNEL_BENCH_GLOB)))
 newest_kernels = {}  # the newest run per device
 for f in kfiles:
     doc = json.loads(f.read_text())
-    if doc.get("date", "") >= newest_kernels.get(doc.get("device"), {}).get("date", ""):
+    if doc.get("rows") and doc.get("date", "") >= newest_kernels.get(doc.get("device"), {}).get("date", ""):
         newest_kernels[doc.get("device")] = doc
 krows = []
 for doc in newest_kernels.values():

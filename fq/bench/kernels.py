@@ -239,18 +239,19 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
     return out
 
 
-def w4a16_rows(bw, log=print):
-    """AdaLN-modulation-like weight-only INT4 shapes (GR00T DiT: 1536 -> 2 x 1536 or 6 x 1536)."""
+def w4a16_rows(bw, log=print, shapes=((1536, 3072), (1536, 9216)), ms=(1, 8, 32)):
+    """Weight-only INT4 against BF16; by default AdaLN-modulation-like shapes (GR00T DiT:
+    1536 -> 2 x 1536 or 6 x 1536)."""
     from fq import kernels
     from fq.quant import pack_int4
     rows = []
-    for K, N in ((1536, 3072), (1536, 9216)):
+    for K, N in shapes:
         g = torch.Generator(device="cuda").manual_seed(7)
         Wb = [torch.randn(N, K, device="cuda", dtype=torch.bfloat16, generator=g) / K ** 0.5 for _ in range(NCOPY)]
         W4 = [pack_int4(torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g)) for _ in range(NCOPY)]
         s = torch.rand(N, device="cuda", generator=g) * 1e-2
         b = torch.randn(N, device="cuda", generator=g)
-        for M in (1, 8, 32):
+        for M in ms:
             X = torch.randn(M, K, device="cuda", dtype=torch.bfloat16, generator=g)
             it = [0]
 
@@ -266,6 +267,64 @@ def w4a16_rows(bw, log=print):
             rows.append(r)
             log(json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()}))
     return rows
+
+
+FQ_US = {"w4a4": "w4a4_us", "w8a8": "w8a8_us", "w4a16": "w4a16_us"}  # a policy GEMM's op -> its timing key
+
+
+def policy_gemm_shapes(paths) -> dict[str, list[dict]]:
+    """The quantized GEMM launches per observation-to-action call that policy-bench JSON files
+    recorded (``gemm_shapes`` of each fq arm): ``{"<policy>.<arm>": rows}``. A file that is not a
+    policy record, or an arm without them, is named in the error."""
+    out = {}
+    for path in paths:
+        doc = json.loads(Path(path).read_text())
+        if "arms" not in doc or "policy" not in doc:
+            raise ValueError(f"{path}: not a policy-bench record (no 'policy' and 'arms')")
+        for arm, rec in doc["arms"].items():
+            if arm.startswith("fq_") and rec.get("gemm_shapes"):
+                for r in rec["gemm_shapes"]:
+                    if r.get("op") not in FQ_US:
+                        raise ValueError(f"{path}: arm {arm}: unknown GEMM op {r.get('op')!r}")
+                out[f"{doc['policy']}.{arm}"] = rec["gemm_shapes"]
+    if not out:
+        raise ValueError(f"no fq arm with gemm_shapes in {', '.join(map(str, paths))} "
+                         "(records written before the benchmark kept them have none)")
+    return out
+
+
+def weighted_totals(rows: list[dict]) -> dict:
+    """One call's quantized projections from per-shape timings: the sum over shapes of launches x
+    the fq op's time (prologue included) and of launches x cuBLAS BF16's, in ms, and their ratio
+    (BF16 over fq: above 1 means the fq projections are faster)."""
+    fq = sum(r["launches"] * r[FQ_US[r["op"]]] for r in rows) / 1e3
+    bf = sum(r["launches"] * r["bf16_us"] for r in rows) / 1e3
+    return {"fq_ms_per_call": fq, "bf16_ms_per_call": bf, "bf16_over_fq": bf / fq if fq else None,
+            "launches": sum(r["launches"] for r in rows)}
+
+
+def run_policy_shapes(sets: dict[str, list[dict]], bw, rate, log=print) -> dict:
+    """Times every distinct shape of ``sets`` once (the main table's method: the fq op with its
+    prologue, and cuBLAS BF16; one timing serves W4A4 and W8A8 at the same M, K, N), then the
+    per-call totals of each set (:func:`weighted_totals`)."""
+    def shape(r):
+        return r["op"] == "w4a16", r["M"], r["K"], r["N"]
+
+    timed: dict[tuple, dict] = {}
+    for key in sorted({shape(r) for rows in sets.values() for r in rows}):
+        weight_only, M, K, N = key
+        if weight_only:
+            timed[key] = w4a16_rows(bw, log=log, shapes=((K, N),), ms=(M,))[0]
+        else:
+            timed[key] = run_shapes({f"{K}x{N}": (K, N)}, [M], bw, rate, log=log)[0]
+    out = {}
+    for name, rows in sets.items():
+        timed_rows = []
+        for r in rows:
+            t = timed[shape(r)]
+            timed_rows.append({**r, "bf16_us": t["bf16_us"], FQ_US[r["op"]]: t[FQ_US[r["op"]]]})
+        out[name] = {"rows": timed_rows, **weighted_totals(timed_rows)}
+    return out
 
 
 def targets(rows):
@@ -339,7 +398,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-w4a16", action="store_true")
     ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out")
     ap.add_argument("--no-rows", action="store_true", help="skip the main table (with --sweep: tune only)")
+    ap.add_argument("--policy-shapes", default="", help="comma-separated policy-bench JSON files: also time their "
+                    "fq arms' recorded GEMM launches (exact M, K, N) and total them per call")
     args = ap.parse_args(argv)
+    # read first: a bad file fails before any GPU time is spent
+    policy_sets = policy_gemm_shapes(args.policy_shapes.split(",")) if args.policy_shapes else {}
     if not torch.cuda.is_available():
         print("fq.bench kernels: needs a CUDA device", file=sys.stderr)
         return 2
@@ -358,6 +421,7 @@ def main(argv=None) -> int:
     skip = {int(k) for k in args.skip_kinds.split(",") if k.strip()}
     sweep = run_sweep(shapes, ms, skip_kinds=skip) if args.sweep else []
     w4a16 = [] if args.no_w4a16 else w4a16_rows(bw)
+    pol = run_policy_shapes(policy_sets, bw, rate) if policy_sets else {}
     tg = targets(rows)
     date = _dt.date.today().isoformat()
     from ..report import checkout_commit
@@ -365,10 +429,11 @@ def main(argv=None) -> int:
            "torch": torch.__version__,
            "kernels": kernels.build_info(), "copy_TBps": bw, "int8_TOPS": rate,
            "method": "CUDA graph of 60 calls, median of 7 replays, 6 weight copies rotated", "rows": rows,
-           "w4a16": w4a16, "sweep": sweep, "targets": tg}
+           "w4a16": w4a16, "sweep": sweep, "policy_shapes": pol, "targets": tg}
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
-    path = outdir / f"kernels-{_slug(props.name)}-{date}.json"
+    # without the main table the file must not replace the day's full run
+    path = outdir / f"kernels-{_slug(props.name)}-{date}{'-no-table' if args.no_rows else ''}.json"
     path.write_text(json.dumps(res, indent=1))
     print()
     print_table(rows)
@@ -376,6 +441,9 @@ def main(argv=None) -> int:
     for k, v in tg.items():
         if not k.endswith("_rows") and k not in ("T3_slower_rows", "T5b_losses"):
             print(f"{k}: {v}")
+    for name, p in pol.items():
+        print(f"{name}: quantized projections per call {p['fq_ms_per_call']:.2f} ms in {p['launches']} launches, "
+              f"cuBLAS BF16 {p['bf16_ms_per_call']:.2f} ms ({p['bf16_over_fq']:.2f}x)")
     print(f"wrote {path}")
     return 0
 

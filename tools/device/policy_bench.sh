@@ -3,7 +3,9 @@
 #   tools/device/policy_bench.sh [policy ...]        (default: pi05 groot_n17)
 # Builds the kernels if needed, then runs the whole-policy latency protocol (python -m fq.bench
 # policy, all five arms) for each policy; the JSON (rewritten after every arm) and logs go to $OUT.
-# ARMS, BUDGET_S (seconds for all policies, default 540) and EXTRA (more bench flags) may be set.
+# ARMS, BUDGET_S (seconds for all policies, default 540), EXTRA (more bench flags) and SHAPES may be set.
+# Then, with the time left, the fq arms' GEMM launches are timed shape by shape (python -m fq.bench
+# kernels --policy-shapes).
 set -uo pipefail
 OUT="${OUT:-/tmp/fq_out}"
 mkdir -p "$OUT"
@@ -31,3 +33,11 @@ for pol in "${policies[@]}"; do
   echo "$pol rc=$? at $(( $(date +%s) - t0 ))s"
   grep -v -i "warn\|flax\|^{" "$OUT/policy-$pol.log" | tail -30
 done
+# The fq arms' recorded GEMM launches timed one by one against cuBLAS BF16 (SHAPES=0 skips it).
+left=$(( BUDGET_S - ($(date +%s) - t0) ))
+records=$(ls "$OUT"/policy-*.json 2>/dev/null | paste -sd, -)
+if [[ "${SHAPES:-1}" == 1 && -n "$records" && $left -ge 45 ]]; then
+  timeout "$left" python3 -m fq.bench kernels --no-rows --no-w4a16 --policy-shapes "$records" --out "$OUT" \
+    >"$OUT/policy-shapes.log" 2>&1
+  echo "policy shapes rc=$?"; grep "quantized projections per call" "$OUT/policy-shapes.log"
+fi

@@ -1,0 +1,77 @@
+"""The kernel benchmark's policy-shape mode on CPU: reading the GEMM launches a policy run
+recorded, timing each distinct shape once, and totalling them per call (GPU timings faked)."""
+import json
+
+import pytest
+
+from fq.bench import kernels as kb
+
+GROOT = [{"op": "w4a4", "M": 41, "K": 1536, "N": 1536, "launches": 192},
+         {"op": "w4a16", "M": 1, "K": 1536, "N": 3072, "launches": 132},
+         {"op": "w4a4", "M": 167, "K": 2048, "N": 49152, "launches": 1}]
+OD8 = [{"op": "w8a8", "M": 41, "K": 1536, "N": 1536, "launches": 192},
+       {"op": "w4a4", "M": 41, "K": 1536, "N": 1536, "launches": 64}]
+
+
+def _record(tmp_path, name, arms, policy="groot_n17"):
+    path = tmp_path / name
+    path.write_text(json.dumps({"policy": policy, "arms": arms}))
+    return path
+
+
+def test_policy_gemm_shapes_reads_the_fq_arms_that_recorded_them(tmp_path):
+    f = _record(tmp_path, "a.json", {"compiled_bf16": {"median_ms": 1.0}, "fq_w4a4": {"gemm_shapes": GROOT},
+                                     "fq_w8a8": {"error": "died"}, "fq_w4a4_od8": {"gemm_shapes": OD8}})
+    got = kb.policy_gemm_shapes([f])
+    assert got == {"groot_n17.fq_w4a4": GROOT, "groot_n17.fq_w4a4_od8": OD8}
+
+
+def test_policy_gemm_shapes_names_the_file_it_cannot_use(tmp_path):
+    bad = tmp_path / "kernels.json"
+    bad.write_text(json.dumps({"rows": []}))
+    with pytest.raises(ValueError, match="kernels.json: not a policy-bench record"):
+        kb.policy_gemm_shapes([bad])
+    old = _record(tmp_path, "old.json", {"fq_w4a4": {"median_ms": 3.0}})
+    with pytest.raises(ValueError, match="no fq arm with gemm_shapes in .*old.json"):
+        kb.policy_gemm_shapes([old])
+    odd = _record(tmp_path, "odd.json", {"fq_w4a4": {"gemm_shapes": [{**GROOT[0], "op": "w2a2"}]}})
+    with pytest.raises(ValueError, match="odd.json: arm fq_w4a4: unknown GEMM op 'w2a2'"):
+        kb.policy_gemm_shapes([odd])
+
+
+def test_main_refuses_a_bad_policy_file_before_touching_the_gpu(tmp_path):
+    bad = tmp_path / "x.json"
+    bad.write_text("{}")
+    with pytest.raises(ValueError, match="x.json"):
+        kb.main(["--policy-shapes", str(bad), "--out", str(tmp_path)])
+
+
+def test_weighted_totals():
+    rows = [{"op": "w4a4", "launches": 10, "w4a4_us": 5.0, "bf16_us": 4.0},
+            {"op": "w4a16", "launches": 4, "w4a16_us": 2.5, "bf16_us": 7.0}]
+    t = kb.weighted_totals(rows)
+    assert t["fq_ms_per_call"] == pytest.approx((10 * 5.0 + 4 * 2.5) / 1e3)
+    assert t["bf16_ms_per_call"] == pytest.approx((10 * 4.0 + 4 * 7.0) / 1e3)
+    assert t["bf16_over_fq"] == pytest.approx(68 / 60) and t["launches"] == 14
+
+
+def test_run_policy_shapes_times_each_distinct_shape_once(monkeypatch):
+    calls = []
+
+    def fake_shapes(shapes, ms, bw, rate, log=print):
+        (name, (K, N)), = shapes.items()
+        calls.append(("gemm", ms[0], K, N))
+        return [{"bf16_us": 1e-3 * K * N / 1e3 + ms[0], "w4a4_us": 2.0 + ms[0], "w8a8_us": 3.0 + ms[0]}]
+
+    def fake_w4a16(bw, log=print, shapes=(), ms=()):
+        calls.append(("w4a16", ms[0]) + shapes[0])
+        return [{"bf16_us": 8.0, "w4a16_us": 4.0}]
+    monkeypatch.setattr(kb, "run_shapes", fake_shapes)
+    monkeypatch.setattr(kb, "w4a16_rows", fake_w4a16)
+    out = kb.run_policy_shapes({"g.fq_w4a4": GROOT, "g.fq_w4a4_od8": OD8}, bw=3.0, rate=900.0, log=lambda *_: None)
+    # M = 41, 1536 -> 1536 appears in both sets, as W4A4 and as W8A8: one timing serves all three
+    assert sorted(calls) == sorted([("gemm", 41, 1536, 1536), ("gemm", 167, 2048, 49152), ("w4a16", 1, 1536, 3072)])
+    g = out["g.fq_w4a4"]
+    assert g["launches"] == 192 + 132 + 1
+    assert g["fq_ms_per_call"] == pytest.approx((192 * 43.0 + 132 * 4.0 + 1 * 169.0) / 1e3)
+    assert out["g.fq_w4a4_od8"]["rows"][0]["w8a8_us"] == 44.0
