@@ -189,10 +189,11 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             cfgs = []
             if M <= 64:
                 nt = 2 if M <= 16 else (4 if M <= 32 else 8)
-                for wr in {2: (1, 2, 4), 4: (2, 4), 8: (2, 4)}[nt]:
+                nts = (6, 8) if 32 < M <= 48 else (nt,)  # 48-token groups where they hold the batch
+                for nt_, wr in [(n, w) for n in nts for w in {2: (1, 2, 4), 4: (2, 4), 6: (2, 4), 8: (2, 4)}[n]]:
                     for split in (1, 2, 4, 8):
                         if split <= (K + 127) // 128:
-                            cfgs.append((1, nt, wr, split))
+                            cfgs.append((1, nt_, wr, split))
                 for wr in (2, 4) if nt == 8 else (2,):  # resident activations (5; 8: deep ring), one
                     for kind in (5, 8):                    # wave or half a wave; refused if they do not fit
                         cfgs += [(kind, nt, wr, 0), (kind, nt, wr, 66)]

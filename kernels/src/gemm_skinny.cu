@@ -547,7 +547,11 @@ cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStre
 }
 
 // Instantiated (nt, wr) pairs (compile time matters for the all-architecture CI build):
-//   integer modes: (2,1) (2,2) (2,4) (4,1) (4,2) (4,4) (8,2) (8,4);  W4A16: (1,1) (2,1) (4,2) (8,4).
+//   integer modes: (2,1) (2,2) (2,4) (4,1) (4,2) (4,4) (6,2) (6,4) (8,2) (8,4);
+//   W4A16: (1,1) (2,1) (4,2) (8,4).
+// nt = 6 (48-token groups) is for 33-48 tokens (GR00T's DiT runs 41): a quarter less MMA work and
+// activation bytes per stage than nt = 8, so a third ring stage fits; explicit only (linear_cfg,
+// the sweep) until a sweep shows where it wins.
 template <int MODE, typename T16>
 cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStream_t st, bool pdl) {
   if (c.split < 1 || g.K % 32 != 0) return cudaErrorInvalidValue;
@@ -570,6 +574,8 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
       case 41: return launch_t<MODE, T16, 4, 1>(g, c, ws, ctr, st, pdl);
       case 42: return launch_t<MODE, T16, 4, 2>(g, c, ws, ctr, st, pdl);
       case 44: return launch_t<MODE, T16, 4, 4>(g, c, ws, ctr, st, pdl);
+      case 62: return launch_t<MODE, T16, 6, 2>(g, c, ws, ctr, st, pdl);
+      case 64: return launch_t<MODE, T16, 6, 4>(g, c, ws, ctr, st, pdl);
       case 82: return launch_t<MODE, T16, 8, 2>(g, c, ws, ctr, st, pdl);
       case 84: return launch_t<MODE, T16, 8, 4>(g, c, ws, ctr, st, pdl);
       default: break;

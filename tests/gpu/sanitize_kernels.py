@@ -38,6 +38,7 @@ for bits in (4, 8):
     b = torch.randn(N, device=dev)
     cfg(1, codes, delta, wq, s, b, bits, 8, 4, 3, torch.bfloat16)      # small M, split 3
     cfg(1, codes, delta, wq, s, b, bits, 2, 1, 1, torch.float32)       # token groups
+    cfg(1, codes, delta, wq, s, b, bits, 6, 2, 2, torch.bfloat16)      # 48-token groups
     cfg(5, codes, delta, wq, s, b, bits, 8, 2, 3, torch.bfloat16)      # resident activations
     cfg(8, c16, d16, wq, s, b, bits, 2, 2, 5, torch.bfloat16)          # the same, deep ring
     if bits == 4:

@@ -166,7 +166,8 @@ def _cfg(a, delta, wq, s, b, bits, kind, p0=0, p1=0, p2=0):
                                    bits, kind, p0, p1, p2, torch.float32)
 
 
-SKINNY_CFGS = [(2, 1, 1), (2, 1, 3), (4, 2, 8), (8, 4, 1), (8, 4, 4), (8, 2, 2), (4, 1, 5), (2, 2, 2), (2, 4, 3), (4, 4, 1)]
+SKINNY_CFGS = [(2, 1, 1), (2, 1, 3), (4, 2, 8), (8, 4, 1), (8, 4, 4), (8, 2, 2), (4, 1, 5), (2, 2, 2), (2, 4, 3), (4, 4, 1),
+               (6, 2, 1), (6, 4, 3)]
 
 
 @pytest.mark.parametrize("bits,kind", [(4, 1), (4, 2), (8, 1)])  # kind 2: the sm_8x INT4-MMA path
