@@ -256,7 +256,7 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
     seen: set = set()
     held = []  # inputs stay alive during the run, so an id is never reused for another tensor
 
-    def rows(x):
+    def tokens(x):
         return x.numel() // x.shape[-1]
 
     def on_quant(mod, args):
@@ -272,11 +272,11 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
         else:
             n = mod.out_features
         op = f"w{mod.bits}a{mod.prologue.bits}"
-        k = (op, rows(x), mod.in_features, n)
+        k = (op, tokens(x), mod.in_features, n)
         counts[k] = counts.get(k, 0) + 1
 
     def on_weight_only(mod, args):
-        k = (f"w{mod.bits}a16", rows(args[0]), mod.in_features, mod.out_features)
+        k = (f"w{mod.bits}a16", tokens(args[0]), mod.in_features, mod.out_features)
         counts[k] = counts.get(k, 0) + 1
 
     hooks = [m.register_forward_pre_hook(on_quant) for m in model.modules() if isinstance(m, QuantLinear)]
