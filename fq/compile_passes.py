@@ -15,10 +15,9 @@ It changes no result: merged nodes compute the same value from the same inputs.
 """
 from __future__ import annotations
 
+import operator
 from functools import lru_cache
 from typing import Any
-
-import operator
 
 import torch
 
