@@ -209,10 +209,10 @@ def grouped_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | 
         fac = {}
         if column:
             fac["column"] = alt.Column(f"{column}:N", title=None, sort=list(dict.fromkeys(df[column])),
-                                       header=alt.Header(labelFontSize=11, labelFontWeight="bold"))
+                                       header=alt.Header(labelFontSize=10, labelFontWeight="bold", labelLimit=width))
         if row:
             fac["row"] = alt.Row(f"{row}:N", title=None, sort=list(dict.fromkeys(df[row])),
-                                 header=alt.Header(labelFontSize=11, labelFontWeight="bold"))
+                                 header=alt.Header(labelFontSize=10, labelFontWeight="bold", labelLimit=height))
         ch = ch.facet(**fac)
         if independent_y:
             ch = ch.resolve_scale(y="independent")
@@ -229,18 +229,21 @@ def stacked_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | 
     xorder = list(x_order) if x_order is not None else list(dict.fromkeys(df[x]))
     xs = alt.X(f"{x}:N", sort=xorder, title=None,
                axis=alt.Axis(labelAngle=0 if df[x].astype(str).str.len().max() < 12 else -30, labelLimit=220))
-    bars = alt.Chart(df).mark_bar().encode(
+    # the layers take their data from the layer chart (below), so a facet splits it: a layer
+    # with data of its own would show every run's rows in every panel
+    bars = alt.Chart().mark_bar().encode(
         x=xs, y=alt.Y(f"sum({y}):Q", title=y_title or y, stack="zero"),
         color=alt.Color(f"{color}:N", sort=corder, scale=alt.Scale(domain=corder, scheme="tableau10"), title=None,
                         legend=alt.Legend(orient="bottom", columns=2)),
         order=alt.Order("_part:Q"), tooltip=[alt.Tooltip(c) for c in df.columns if c != "_part"])
-    totals = alt.Chart(df).mark_text(dy=-4, fontSize=8, baseline="bottom", color="#333").encode(
+    totals = alt.Chart().mark_text(dy=-4, fontSize=8, baseline="bottom", color="#333").encode(
         x=xs, y=alt.Y(f"sum({y}):Q"), text=alt.Text(f"sum({y}):Q", format=total_fmt))
     data = df.assign(_part=df[color].map({c: i for i, c in enumerate(corder)}))
     ch = alt.layer(bars, totals, data=data).properties(width=width, height=height)
     if column:
         ch = ch.facet(column=alt.Column(f"{column}:N", title=None, sort=list(dict.fromkeys(df[column])),
-                                        header=alt.Header(labelFontSize=11, labelFontWeight="bold")))
+                                        header=alt.Header(labelFontSize=10, labelFontWeight="bold",
+                                                          labelLimit=width)))
         ch = ch.resolve_scale(y="independent")
     return ch.properties(title=title) if title else ch
 

@@ -189,6 +189,16 @@ def test_stacked_bars_print_each_total_and_keep_the_part_order():
     assert parts == {"steps": 0, "prefix": 1}
 
 
+def test_stacked_bars_facets_show_each_run_alone():
+    """Two runs: each panel stacks its own rows only (every total is one run's, none the sum)."""
+    df = pd.DataFrame({"run": ["A"] * 4 + ["B"] * 4, "arm": ["eager", "eager", "W4A4", "W4A4"] * 2,
+                       "component": ["prefix", "steps"] * 4, "ms": [1.3, 2.5, 0.5, 0.75, 6.0, 4.0, 2.0, 3.0]})
+    svg = figures.to_svg(figures.stacked_bars(df, x="arm", y="ms", color="component", column="run", total_fmt=".2f"))
+    for total in ("3.80", "1.25", "10.00", "5.00"):
+        assert total in svg, total
+    assert "13.80" not in svg and "6.25" not in svg
+
+
 def test_method_colours_are_fixed():
     s = figures.method_scale(["FQ W4A4", "something", "BF16 PyTorch"])
     assert s.range[0] == figures.METHOD_COLORS["FQ W4A4"] and s.range[2] == figures.METHOD_COLORS["BF16 PyTorch"]
