@@ -43,6 +43,7 @@ import copy
 import dataclasses
 import glob
 import json
+import re
 from pathlib import Path
 
 import pandas as pd
@@ -148,18 +149,21 @@ for f, doc in sorted(docs, key=lambda fd: (fd[1].get("date", ""), not fd[1].get(
     latest[(doc.get("policy"), doc.get("device"), doc.get("size"))] = (f, doc)
 here_lat, bench_rows, comp_rows = [], [], []
 for f, doc in docs:
-    shown = latest[(doc.get("policy"), doc.get("device"), doc.get("size"))][0] == f
+    # the chart shows runs of the current record format (policy id and size); the table lists all
+    shown = latest[(doc.get("policy"), doc.get("device"), doc.get("size"))][0] == f and doc.get("size") is not None
     for arm, r in doc.get("arms", {}).items():
         if "median_ms" in r:
-            platform = f"here: {doc.get('device')}, {doc.get('policy')} ({doc.get('size')}, {doc.get('date')})"
+            gpu = re.search(r"[A-Z]+\d+[A-Z]*", str(doc.get("device")).replace("NVIDIA ", ""))
+            platform = f"here: {doc.get('policy')}, {gpu.group(0) if gpu else doc.get('device')}, {doc.get('date')}"
             if shown:
                 here_lat.append({"platform": platform, "method": ARM_LABEL.get(arm, arm), "source": "here",
                                  "ms": r["median_ms"]})
+                run = platform[len("here: "):]
                 for name, c in (r.get("components") or {}).items():
-                    comp_rows.append({"run": platform, "arm": ARM_LABEL.get(arm, arm),
+                    comp_rows.append({"run": run, "arm": ARM_LABEL.get(arm, arm),
                                       "component": ".".join(name.split(".")[-2:]), "ms": c["ms_per_obs"]})
                 if "components_rest_ms" in r:
-                    comp_rows.append({"run": platform, "arm": ARM_LABEL.get(arm, arm),
+                    comp_rows.append({"run": run, "arm": ARM_LABEL.get(arm, arm),
                                       "component": "between components", "ms": max(r["components_rest_ms"], 0.0)})
             bench_rows.append({"file": f.name, "policy": doc.get("policy"), "device": doc.get("device"), "arm": arm,
                                "median ms": r["median_ms"], "x eager": r.get("speedup_vs_eager"),
@@ -183,7 +187,8 @@ lat = pd.DataFrame(paper_lat + here_lat)
 latency_chart = figures.grouped_bars(lat, x="method", y="ms", color="method", column="platform", fmt=".0f",
                                      width=200, height=170, y_title="observation-to-action latency (ms)",
                                      independent_y=True, x_order=list(ARM_LABEL.values()),
-                                     title="Latency at batch 1 (paper: TensorRT on Orin; here: the kit's kernels, if run)")
+                                     title="Latency at batch 1 (paper: TensorRT on Orin; here: the kit's kernels, "
+                                           "with torch.compile + CUDA graphs as the float engine)")
 figures.save(latency_chart, "fig_latency", png=PNG_PREVIEW)
 latency_chart
 
