@@ -294,3 +294,20 @@ def test_quantized_gemm_shapes_counts_one_launch_per_fused_site(rng):
                    {"op": "w4a4", "M": 3, "K": 128, "N": 96, "launches": 1},
                    {"op": "w8a8", "M": 3, "K": 48, "N": 128, "launches": 1}]
     assert all(not m._forward_pre_hooks for m in model)  # hooks removed
+
+
+def test_groot_fq_arm_compiles_no_more_graphs_than_the_float_control():
+    """The backbone has graph breaks in every decoder layer, so each layer's code is one frame
+    reused for all layers; a fused consumer guarded on anything per-layer (its name was) would
+    recompile it per layer (on the H100: up to Dynamo's limit, then eager)."""
+    from torch._dynamo.utils import counters
+
+    from fq.bench.policy import run
+    graphs = {}
+    for arm in ("compiled_bf16", "fq_w4a4"):
+        counters.clear()
+        res = run("groot_n17", [arm], size="tiny", device="cpu", warmup=1, iterations=1, out_dir=None,
+                  compile_mode="default", compile_backend="eager", profile_calls=0)
+        assert "error" not in res["arms"][arm], res["arms"][arm]
+        graphs[arm] = counters["stats"]["unique_graphs"]
+    assert 0 < graphs["fq_w4a4"] <= graphs["compiled_bf16"], graphs
