@@ -311,3 +311,26 @@ def test_groot_fq_arm_compiles_no_more_graphs_than_the_float_control():
         assert "error" not in res["arms"][arm], res["arms"][arm]
         graphs[arm] = counters["stats"]["unique_graphs"]
     assert 0 < graphs["fq_w4a4"] <= graphs["compiled_bf16"], graphs
+
+
+def test_each_arm_frees_the_previous_arms_policy_before_it_loads(monkeypatch):
+    """An arm's peak memory is its own: when the next arm loads, nothing holds the previous arm's
+    policy any more (a closure over it did, so every later arm's peak counted two policies)."""
+    import gc
+    import weakref
+
+    import fq.bench.policy as bp
+    loaded, alive_at_load = [], []
+    real_load = bp._load
+
+    def load(*a, **k):
+        gc.collect()
+        alive_at_load.append(sum(r() is not None for r in loaded))
+        out = real_load(*a, **k)
+        loaded.append(weakref.ref(out.model))
+        return out
+    monkeypatch.setattr(bp, "_load", load)
+    res = bp.run("pi05", ["eager_bf16", "fq_w4a4", "compiled_bf16"], size="tiny", device="cpu", warmup=1,
+                 iterations=1, out_dir=None, compile_mode="default", compile_backend="eager", profile_calls=0)
+    assert all("error" not in r for r in res["arms"].values())
+    assert alive_at_load == [0, 0, 0], alive_at_load

@@ -425,8 +425,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             torch.set_float32_matmul_precision(precision_before)
         result["arms"][arm] = rec
         # Free this arm's policy, compiled graphs and CUDA-graph pools before the next arm loads, so
-        # each arm's peak memory is its own.
-        rec = model = loaded = res = None
+        # each arm's peak memory is its own (the timed closure holds the policy too).
+        rec = model = loaded = res = observation_to_action = obs = noise = ref = out = batches = None
         torch._dynamo.reset()
         gc.collect()
         if dev.type == "cuda":
