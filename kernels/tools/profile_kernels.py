@@ -32,4 +32,12 @@ case(64, 2048, 32768, 4)
 case(16, 16384, 2048, 4)
 case(1024, 2048, 32768, 8, 3, (2, 1, 256))
 case(1024, 2048, 32768, 4, 3, (2, 1, 256))
+# the launches the policies spend most fq time in (docs/latency.md): pi0.5's expert at 50 tokens
+# (auto: 64-row groups), GR00T's DiT at 41 tokens with 64- and 48-token groups
+case(50, 1024, 2560, 4)
+case(50, 4096, 1024, 4)
+case(41, 1536, 1536, 4)
+case(41, 1536, 1536, 4, 1, (6, 2, 1))
+case(41, 6144, 1536, 4)
+case(41, 6144, 1536, 4, 1, (6, 2, 4))
 print("profile_kernels: ok")
