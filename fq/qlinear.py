@@ -165,6 +165,27 @@ class QuantLinear(nn.Module):
         # original compute dtype; the placeholder holds no data and is not saved.
         self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
 
+    def _apply(self, fn, recurse=True):
+        # A fused consumer's buffers are views of its site's stacked ones; moving or casting the
+        # model applies fn to each buffer on its own and would copy them apart (the weights twice
+        # in memory). The children (the prologue, hence the stacked GEMM) are applied first.
+        super()._apply(fn, recurse)
+        self.view_stacked()
+        return self
+
+    def view_stacked(self) -> None:
+        """Point this consumer's weight buffers at its columns of the site's stacked GEMM
+        (:func:`fuse_site_gemms`); nothing for an unfused consumer."""
+        gemm = self.prologue._modules.get("gemm")
+        if gemm is None or self.columns is None:
+            return
+        n0, n1 = self.columns
+        self.weight_codes = gemm.weight_codes[n0:n1]
+        self.weight_scale = gemm.weight_scale[n0:n1]
+        if self.bias is not None:
+            self.bias = gemm.bias[n0:n1]
+        self._unpacked = None
+
     def codes(self, cache: bool = True) -> torch.Tensor:
         """Unpacked int8 weight codes [n, d] (cached unless ``cache`` is False)."""
         if self._unpacked is not None and self._unpacked.device == self.weight_codes.device:
@@ -263,9 +284,9 @@ class SiteGemm(nn.Module):
 def fuse_site_gemms(model: nn.Module) -> int:
     """Give every site with two or more :class:`QuantLinear` consumers one :class:`SiteGemm`
     (deployment: the q/k/v and gate/up GEMMs become one launch each). The consumers' weight
-    buffers become views of the stacked ones (no second copy). Apply it once the model is on
-    its device: moving it afterwards copies those views apart (correct, but the memory is
-    spent twice). Returns how many sites were fused; calling it again fuses nothing more."""
+    buffers become views of the stacked ones (no second copy), and stay views when the model is
+    moved or cast afterwards (:meth:`QuantLinear._apply`). Returns how many sites were fused;
+    calling it again fuses nothing more."""
     groups: dict[int, list[QuantLinear]] = {}
     for m in model.modules():
         if isinstance(m, QuantLinear) and "gemm" not in m.prologue._modules:
@@ -275,15 +296,10 @@ def fuse_site_gemms(model: nn.Module) -> int:
         if len(consumers) < 2 or len({c.bits for c in consumers}) > 1:
             continue
         gemm = SiteGemm(consumers)
-        for c in consumers:
-            n0, n1 = gemm.columns[c.name]
-            c.columns = (n0, n1)
-            c.weight_codes = gemm.weight_codes[n0:n1]
-            c.weight_scale = gemm.weight_scale[n0:n1]
-            if c.bias is not None:
-                c.bias = gemm.bias[n0:n1]
-            c._unpacked = None
         consumers[0].prologue.gemm = gemm
+        for c in consumers:
+            c.columns = gemm.columns[c.name]
+            c.view_stacked()
         consumers[0].prologue.clear_cache()
         fused += 1
     return fused

@@ -241,3 +241,26 @@ def test_fused_layers_sharing_code_compile_once(rng):
         outs = [f(layer, x) for layer in layers]  # a recompile for the second layer raises
     for layer, out in zip(layers, outs):
         assert torch.equal(out, layer_forward(layer, x))
+
+
+def test_fused_consumers_stay_views_when_the_model_is_cast(rng):
+    """Casting or moving a fused model applies the conversion to each buffer on its own; the
+    consumers' weight buffers must end up views of the stacked ones again, not second copies."""
+    from fq.qlinear import fuse_site_gemms
+    model = _two_consumer_model(rng)
+    fuse_site_gemms(model)
+    x = torch.randn(4, 128, generator=rng, dtype=torch.float64)
+    model.double()
+    gemm = model[0].prologue.gemm
+    assert gemm.weight_scale.dtype == torch.float64
+    for c in model:
+        n0, n1 = c.columns
+        assert c.weight_scale.dtype == torch.float64
+        assert c.weight_scale.data_ptr() == gemm.weight_scale[n0:n1].data_ptr()
+        assert c.bias.data_ptr() == gemm.bias[n0:n1].data_ptr()
+        assert c.weight_codes.data_ptr() == gemm.weight_codes[n0:n1].data_ptr()
+    fused = [m(x) for m in model]
+    for m in model:  # the same consumers unfused, on their own (copied) buffers
+        m.columns = None
+    for m, y in zip(model, fused):
+        assert torch.equal(m(x), y)
