@@ -173,11 +173,17 @@ class QuantLinear(nn.Module):
         self.view_stacked()
         return self
 
+    @property
+    def stacked_gemm(self) -> "SiteGemm | None":
+        """The site's stacked GEMM this consumer reads its columns from, or None (unfused)."""
+        gemm = self.prologue._modules.get("gemm")
+        return gemm if gemm is not None and self.columns is not None else None
+
     def view_stacked(self) -> None:
         """Point this consumer's weight buffers at its columns of the site's stacked GEMM
         (:func:`fuse_site_gemms`); nothing for an unfused consumer."""
-        gemm = self.prologue._modules.get("gemm")
-        if gemm is None or self.columns is None:
+        gemm = self.stacked_gemm
+        if gemm is None:
             return
         n0, n1 = self.columns
         self.weight_codes = gemm.weight_codes[n0:n1]
@@ -199,13 +205,12 @@ class QuantLinear(nn.Module):
         if x.shape[-1] != self.in_features:
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {self.in_features}")
         codes, delta = self.prologue(x)
-        gemm = self.prologue._modules.get("gemm")
-        if gemm is not None and self.columns is not None:
-            n0, n1 = self.columns
-            y = gemm(codes, delta, self.prologue._use_kernel(x), x.dtype)[..., n0:n1]
-            return y.to(x.dtype if x.dtype.is_floating_point else torch.float32)
-        y = _integer_gemm(self, codes, delta, self.prologue._use_kernel(x), x.dtype, self.codes)
         out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
+        gemm = self.stacked_gemm
+        if gemm is not None:
+            n0, n1 = self.columns
+            return gemm(codes, delta, self.prologue._use_kernel(x), x.dtype)[..., n0:n1].to(out_dtype)
+        y = _integer_gemm(self, codes, delta, self.prologue._use_kernel(x), x.dtype, self.codes)
         return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
 
     def reference(self, x: torch.Tensor, quantized: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:

@@ -261,8 +261,8 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
 
     def on_quant(mod, args):
         x = args[0]
-        gemm = mod.prologue._modules.get("gemm")
-        if gemm is not None and mod.columns is not None:
+        gemm = mod.stacked_gemm
+        if gemm is not None:
             key = (id(gemm), id(x), x._version)
             if key in seen:
                 return
