@@ -180,6 +180,11 @@ def stack_panels(panels: Sequence, title: str = "") -> alt.VConcatChart:
 
 # ---------------------------------------------------------------------------- bars, points, lines
 
+def _facet_header(limit: int) -> alt.Header:
+    """Facet labels in bold, cut to their panel's size so neighbours do not overlap."""
+    return alt.Header(labelFontSize=10, labelFontWeight="bold", labelLimit=limit)
+
+
 def grouped_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | None = None, row: str | None = None,
                  labels: bool = True, fmt: str = ".1f", title: str = "", y_title: str | None = None,
                  x_title: str | None = None, log: bool = False, y_domain: Sequence[float] | None = None,
@@ -209,10 +214,10 @@ def grouped_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | 
         fac = {}
         if column:
             fac["column"] = alt.Column(f"{column}:N", title=None, sort=list(dict.fromkeys(df[column])),
-                                       header=alt.Header(labelFontSize=10, labelFontWeight="bold", labelLimit=width))
+                                       header=_facet_header(width))
         if row:
             fac["row"] = alt.Row(f"{row}:N", title=None, sort=list(dict.fromkeys(df[row])),
-                                 header=alt.Header(labelFontSize=10, labelFontWeight="bold", labelLimit=height))
+                                 header=_facet_header(height))
         ch = ch.facet(**fac)
         if independent_y:
             ch = ch.resolve_scale(y="independent")
@@ -242,8 +247,7 @@ def stacked_bars(df: pd.DataFrame, *, x: str, y: str, color: str, column: str | 
     ch = alt.layer(bars, totals, data=data).properties(width=width, height=height)
     if column:
         ch = ch.facet(column=alt.Column(f"{column}:N", title=None, sort=list(dict.fromkeys(df[column])),
-                                        header=alt.Header(labelFontSize=10, labelFontWeight="bold",
-                                                          labelLimit=width)))
+                                        header=_facet_header(width)))
         ch = ch.resolve_scale(y="independent")
     return ch.properties(title=title) if title else ch
 

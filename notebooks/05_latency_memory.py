@@ -154,11 +154,10 @@ for f, doc in docs:
     for arm, r in doc.get("arms", {}).items():
         if "median_ms" in r:
             gpu = re.search(r"[A-Z]+\d+[A-Z]*", str(doc.get("device")).replace("NVIDIA ", ""))
-            platform = f"here: {doc.get('policy')}, {gpu.group(0) if gpu else doc.get('device')}, {doc.get('date')}"
+            run = f"{doc.get('policy')}, {gpu.group(0) if gpu else doc.get('device')}, {doc.get('date')}"
             if shown:
-                here_lat.append({"platform": platform, "method": ARM_LABEL.get(arm, arm), "source": "here",
+                here_lat.append({"platform": f"here: {run}", "method": ARM_LABEL.get(arm, arm), "source": "here",
                                  "ms": r["median_ms"]})
-                run = platform[len("here: "):]
                 for name, c in (r.get("components") or {}).items():
                     comp_rows.append({"run": run, "arm": ARM_LABEL.get(arm, arm),
                                       "component": ".".join(name.split(".")[-2:]), "ms": c["ms_per_obs"]})
