@@ -70,7 +70,7 @@ def _register_fakes() -> None:
         return out_2d(codes, w.shape[0], out_dtype or torch.bfloat16)
 
     @torch.library.register_fake("fq::linear_cfg")
-    def _cfg(codes, delta, w, w_scale, bias, wbits, kind, p0, p1, p2, out_dtype=None):
+    def _cfg(codes, delta, w, w_scale, bias, wbits, kind, p0, p1, p2, out_dtype=None, p3=0):
         return out_2d(codes, w.shape[0], out_dtype or torch.bfloat16)
 
     @torch.library.register_fake("fq::w4a16_linear")

@@ -75,3 +75,13 @@ def test_run_policy_shapes_times_each_distinct_shape_once(monkeypatch):
     assert g["launches"] == 192 + 132 + 1
     assert g["fq_ms_per_call"] == pytest.approx((192 * 43.0 + 132 * 4.0 + 1 * 169.0) / 1e3)
     assert out["g.fq_w4a4_od8"]["rows"][0]["w8a8_us"] == 44.0
+
+
+def test_select_shapes_takes_names_and_k_by_n():
+    from fq.bench.kernels import SHAPES, select_shapes
+    assert select_shapes("") == SHAPES
+    got = select_shapes("pi05.exp.down, 2048x1024")
+    assert list(got) == ["pi05.exp.down", "2048x1024"]
+    assert got["pi05.exp.down"] == SHAPES["pi05.exp.down"] and got["2048x1024"] == (2048, 1024)
+    with pytest.raises(ValueError, match="unknown shape 'pi05.nope'"):
+        select_shapes("pi05.nope")

@@ -197,7 +197,12 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                 for wr in (2, 4) if nt == 8 else (2,):  # resident activations (5; 8: deep ring), one
                     for kind in (5, 8):                    # wave or half a wave; refused if they do not fit
                         cfgs += [(kind, nt, wr, 0), (kind, nt, wr, 66)]
-            if M >= 64 and cc == (9, 0):
+            if 32 < M <= 64 and cc == (9, 0):  # one token tile: narrow tiles, split-K across CTAs (p3)
+                for wgm, wgn, bn in ((1, 1, 64), (1, 2, 64), (1, 1, 128)):
+                    for split in (1, 2, 3, 4, 6, 8):
+                        if split <= (K + 127) // 128:
+                            cfgs += [(3, wgm, wgn, bn, split), (7, wgm, wgn, bn, split)]
+            if M > 64 and cc == (9, 0):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128), (1, 2, 64), (1, 1, 128), (1, 1, 64)):
                     cfgs.append((3, wgm, wgn, bn))
                     cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (INT4 only)
@@ -206,18 +211,21 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
-                for kind, p0, p1, p2 in cfgs:
+                for kind, p0, p1, p2, *rest in cfgs:
                     if kind == 7 and bits == 8:  # nothing to unpack: kind 3's kernel
                         continue
+                    p3 = rest[0] if rest else 0
                     it = [0]
 
-                    def fn(kind=kind, p0=p0, p1=p1, p2=p2, C=C, D=D, Ws=Ws, bits=bits):
+                    def fn(kind=kind, p0=p0, p1=p1, p2=p2, p3=p3, C=C, D=D, Ws=Ws, bits=bits):
                         it[0] = (it[0] + 1) % NCOPY
-                        return torch.ops.fq.linear_cfg(C, D, Ws[it[0]], s, b, bits, kind, p0, p1, p2, None)
+                        return torch.ops.fq.linear_cfg(C, D, Ws[it[0]], s, b, bits, kind, p0, p1, p2, None, p3)
 
                     t, err = _try(fn)
                     rec = {"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": kind, "p": [p0, p1, p2],
                            "us": t}
+                    if p3:
+                        rec["split"] = p3
                     if err:
                         rec["err"] = err
                     out.append(rec)
@@ -234,7 +242,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                 out.append({"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": "auto", "us": t})
                 if best:
                     log(f"sweep {name:16s} M={M:5d} W{bits}: auto {t:8.2f} us, best {best['us']:8.2f} us "
-                        f"kind={best['kind']} p={best['p']}")
+                        f"kind={best['kind']} p={best['p']}" + (f" split={best['split']}" if best.get("split") else ""))
         del W4, W8
         torch.cuda.empty_cache()
     return out
@@ -371,6 +379,23 @@ def targets(rows):
     return res
 
 
+def select_shapes(spec: str) -> dict[str, tuple[int, int]]:
+    """``--shapes``: every anchor shape when empty, else the named ones and any ``KxN`` (e.g. a
+    policy projection the anchors lack: ``2048x1024``), in the order given."""
+    if not spec:
+        return dict(SHAPES)
+    out = {}
+    for name in (n.strip() for n in spec.split(",") if n.strip()):
+        if name in SHAPES:
+            out[name] = SHAPES[name]
+        elif re.fullmatch(r"\d+x\d+", name):
+            k, n = (int(v) for v in name.split("x"))
+            out[name] = (k, n)
+        else:
+            raise ValueError(f"--shapes: unknown shape {name!r} (names: {', '.join(SHAPES)}; or KxN)")
+    return out
+
+
 def print_table(rows, out=sys.stdout):
     hdr = (f"{'shape':16s} {'M':>5s} {'bf16':>7s} {'int8':>7s} {'fp8':>7s} {'w4a4':>7s} {'w4gemm':>7s} {'w8a8':>7s} "
            f"{'w8gemm':>7s} {'prolog':>7s} {'roofW4':>7s} | {'x4/bf':>6s} {'x8/bf':>6s} {'x8/fp8':>6s} {'w4/roof':>7s} {'pro%bw':>6s}")
@@ -392,7 +417,7 @@ def print_table(rows, out=sys.stdout):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fq.bench kernels", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "results" / "bench"), help="output folder for the JSON")
-    ap.add_argument("--shapes", default="", help="comma-separated subset of shape names")
+    ap.add_argument("--shapes", default="", help="comma-separated shape names, or KxN for any other shape")
     ap.add_argument("--ms", default=",".join(map(str, MS)), help="token counts M")
     ap.add_argument("--sweep", action="store_true", help="also time explicit kernel configurations")
     ap.add_argument("--pdl-ab", action="store_true", help="also time W4A4/W8A8 with programmatic dependent launch off")
@@ -404,6 +429,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     # read first: a bad file fails before any GPU time is spent
     policy_sets = policy_gemm_shapes(args.policy_shapes.split(",")) if args.policy_shapes else {}
+    shapes = select_shapes(args.shapes)
     if not torch.cuda.is_available():
         print("fq.bench kernels: needs a CUDA device", file=sys.stderr)
         return 2
@@ -411,7 +437,6 @@ def main(argv=None) -> int:
     kernels.require("w4a4_linear")
     torch.backends.cuda.matmul.allow_tf32 = False
     props = torch.cuda.get_device_properties(0)
-    shapes = {k: v for k, v in SHAPES.items() if not args.shapes or k in args.shapes.split(",")}
     ms = [int(m) for m in args.ms.split(",") if m]
     print(f"device {props.name} SMs {props.multi_processor_count} L2 {getattr(props, 'L2_cache_size', None)} "
           f"kernels {kernels.build_info()} torch {torch.__version__}", flush=True)

@@ -60,8 +60,12 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
 // Supported (wgm, wgn, bn): (2,1,256) (2,1,128) (1,2,128) (1,2,64) (1,1,128) (1,1,64).
 // cm: CTAs per cluster along M (1 or 2); unpackers: INT4 unpacked by warps of the producer
 // warpgroup (version 4) instead of by the consumers (version 3); clusters always use them.
-struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; };
-cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, cudaStream_t stream, bool pdl);
+// split: CTAs along K (cm = 1 only; > 1 needs a workspace of wgmma_workspace_words() int32 and a
+// zeroed ticket counter per tile, wgmma_tiles(), like the small-M kernel).
+struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; int split = 1; };
+size_t wgmma_workspace_words(int M, int N, WgmmaCfg c);
+size_t wgmma_tiles(int M, int N, WgmmaCfg c);
+cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, int* ctr, cudaStream_t stream, bool pdl);
 bool wgmma_compiled();  // true when the binary holds sm_90a code
 
 // Weight-only INT4 (W4A16): y = x (s_j q_j)^T + b with x bf16/fp16 [M, K], out like x.

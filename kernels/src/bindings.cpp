@@ -7,6 +7,7 @@
 #include <c10/cuda/CUDAGuard.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdlib>
 #include <mutex>
@@ -107,7 +108,7 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // same with the native s4 MMA (tests of the sm_8x path), 8 kind 5 with a ring twice as deep.
 // 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Auto dispatch uses kinds 1
 // and 3; the others are chosen explicitly until a sweep shows where they win (docs/kernels.md).
-// p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn).
+// p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn); p3: the wgmma kinds' split-K (0: none).
 // Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
 // Small M: 32-row CTAs (wr = 2) by default; 64-row CTAs (wr = 4) where the grid has rows to spare
 // (wide N) or K is long (fewer activation re-reads per weight byte, split-K fills the machine).
@@ -139,8 +140,15 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) 
 // The wgmma tile: one 64 x 64 warpgroup tile at M <= 64; above, the fewest tile-waves weighted
 // by a per-tile efficiency measured on the H100 (INT4 favours two consumer warpgroups along M,
 // which share the unpacked weight tile).
-fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int sms, int wbits) {
-  if (M <= 64) return {1, 1, 64};
+fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
+  if (M <= 64) {
+    // One 64 x 64 tile per CTA; where the tiles leave SMs idle (narrow N), split K across CTAs
+    // up to one CTA per SM, keeping at least two 128-channel stages per CTA.
+    fqk::WgmmaCfg c{1, 1, 64};
+    const int64_t tiles = (N + 63) / 64, kc = (K + 127) / 128;
+    c.split = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>({sms / std::max<int64_t>(tiles, 1), 8, kc / 2})));
+    return c;
+  }
   struct Cand { int wgm, wgn, bn, per_sm; double eff8, eff4; };
   const Cand cands[] = {{2, 1, 256, 1, 1.0, 1.0}, {1, 2, 128, 1, 0.95, 0.4}, {2, 1, 128, 1, 0.85, 0.8},
                         {1, 2, 64, 1, 0.8, 0.4},   {1, 1, 128, 1, 0.65, 0.4}, {1, 1, 64, 2, 0.55, 0.45}};
@@ -191,27 +199,34 @@ int* ticket_counters(int dev) {
   return p;
 }
 
-// Launch the small-M kernel with its split-K workspace (falls back to split = 1 when the
-// ticket counters are unavailable).
-template <typename Launch>
-void run_skinny(const Tensor& like, int M, int N, fqk::SkinnyCfg c, Launch&& launch, const char* name) {
+// Launch a kernel configuration `c` (small-M or wgmma) with its split-K workspace: `tiles(c)`
+// ticket counters and `words(c)` int32 of partials. Falls back to split = 1 when the ticket
+// counters are unavailable (first use inside a graph capture) or too few.
+template <typename Cfg, typename Tiles, typename Words, typename Launch>
+void run_split_k(const Tensor& like, Cfg c, Tiles&& tiles, Words&& words, Launch&& launch, const char* name) {
   Tensor ws;
   int* ctr = nullptr;
   if (c.split > 1) {
     ctr = ticket_counters(like.get_device());
-    if (ctr == nullptr || fqk::skinny_tiles(M, N, c) > kMaxTickets) {
+    if (ctr == nullptr || tiles(c) > kMaxTickets) {
       c.split = 1;
       ctr = nullptr;
     } else {
-      ws = at::empty({static_cast<int64_t>(fqk::skinny_workspace_words(M, N, c))}, like.options().dtype(at::kInt));
+      ws = at::empty({static_cast<int64_t>(words(c))}, like.options().dtype(at::kInt));
     }
   }
   check_cuda(launch(c, ws.defined() ? ws.data_ptr<int>() : nullptr, ctr), name);
 }
 
+template <typename Launch>
+void run_skinny(const Tensor& like, int M, int N, fqk::SkinnyCfg c, Launch&& launch, const char* name) {
+  run_split_k(like, c, [&](fqk::SkinnyCfg cc) { return fqk::skinny_tiles(M, N, cc); },
+              [&](fqk::SkinnyCfg cc) { return fqk::skinny_workspace_words(M, N, cc); }, launch, name);
+}
+
 Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor& w_in, const Tensor& w_scale_in,
                    const c10::optional<Tensor>& bias_in, c10::optional<at::ScalarType> out_dtype, int64_t wbits,
-                   int64_t kind, int64_t p0, int64_t p1, int64_t p2) {
+                   int64_t kind, int64_t p0, int64_t p1, int64_t p2, int64_t p3) {
   const char* name = wbits == 4 ? "fq::w4a4_linear" : "fq::w8a8_linear";
   TORCH_CHECK(wbits == 4 || wbits == 8, "fq linear: wbits must be 4 or 8");
   TORCH_CHECK(codes_in.is_cuda() && codes_in.dim() == 2 && codes_in.scalar_type() == at::kChar, name,
@@ -271,9 +286,15 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
       return fqk::launch_skinny(g, wb, s4, cc, ws, ctr, stream, pdl);
     }, name);
   };
+  auto wgmma = [&](fqk::WgmmaCfg c) {
+    run_split_k(codes, c, [&](fqk::WgmmaCfg cc) { return fqk::wgmma_tiles(g.M, g.N, cc); },
+                [&](fqk::WgmmaCfg cc) { return fqk::wgmma_workspace_words(g.M, g.N, cc); },
+                [&](fqk::WgmmaCfg cc, int* ws, int* ctr) { return fqk::launch_wgmma(g, wb, cc, ws, ctr, stream, pdl); },
+                name);
+  };
   if (kind == 0) {
     if (auto_takes_wgmma(M, N, Kp, wb) && wgmma_ok(codes)) {
-      check_cuda(fqk::launch_wgmma(g, wb, wgmma_auto(M, N, sms, wb), stream, pdl), name);
+      wgmma(wgmma_auto(M, N, Kp, sms, wb));
     } else {
       skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
     }
@@ -295,13 +316,17 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
   } else if (kind == 3 || kind == 4 || kind == 7) {
     TORCH_CHECK(wgmma_ok(codes), name, ": the wgmma kernel needs an sm_90 device and an sm_90 build");
-    fqk::WgmmaCfg c = wgmma_auto(M, N, sms, wb);
+    fqk::WgmmaCfg c = wgmma_auto(M, N, Kp, sms, wb);
     if (p0 > 0) c.wgm = static_cast<int>(p0);
     if (p1 > 0) c.wgn = static_cast<int>(p1);
     if (p2 > 0) c.bn = static_cast<int>(p2);
     c.cm = kind == 4 ? 2 : 1;
     c.unpackers = kind == 7;
-    check_cuda(fqk::launch_wgmma(g, wb, c, stream, pdl), name);
+    c.split = p3 > 0 ? static_cast<int>(p3) : 1;  // an explicit tile runs unsplit unless p3 says
+    TORCH_CHECK(c.split <= (Kp + 127) / 128 && (c.split == 1 || c.cm == 1), name,
+                ": wgmma split-K takes at most one CTA per 128-channel chunk and no cluster (split=", c.split,
+                ", K=", Kp, ", kind=", kind, ")");
+    wgmma(c);
   } else {
     TORCH_CHECK(false, name, ": unknown kernel kind ", kind);
   }
@@ -310,16 +335,16 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
 
 Tensor w4a4_linear(const Tensor& codes, const Tensor& delta, const Tensor& w, const Tensor& w_scale,
                    const c10::optional<Tensor>& bias, c10::optional<at::ScalarType> out_dtype) {
-  return linear_impl(codes, delta, w, w_scale, bias, out_dtype, 4, 0, 0, 0, 0);
+  return linear_impl(codes, delta, w, w_scale, bias, out_dtype, 4, 0, 0, 0, 0, 0);
 }
 Tensor w8a8_linear(const Tensor& codes, const Tensor& delta, const Tensor& w, const Tensor& w_scale,
                    const c10::optional<Tensor>& bias, c10::optional<at::ScalarType> out_dtype) {
-  return linear_impl(codes, delta, w, w_scale, bias, out_dtype, 8, 0, 0, 0, 0);
+  return linear_impl(codes, delta, w, w_scale, bias, out_dtype, 8, 0, 0, 0, 0, 0);
 }
 Tensor linear_cfg(const Tensor& codes, const Tensor& delta, const Tensor& w, const Tensor& w_scale,
                   const c10::optional<Tensor>& bias, int64_t wbits, int64_t kind, int64_t p0, int64_t p1, int64_t p2,
-                  c10::optional<at::ScalarType> out_dtype) {
-  return linear_impl(codes, delta, w, w_scale, bias, out_dtype, wbits, kind, p0, p1, p2);
+                  c10::optional<at::ScalarType> out_dtype, int64_t p3) {
+  return linear_impl(codes, delta, w, w_scale, bias, out_dtype, wbits, kind, p0, p1, p2, p3);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -396,7 +421,7 @@ TORCH_LIBRARY(fq, m) {
         "ScalarType? out_dtype=None) -> Tensor");
   m.def("w4a16_linear(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias) -> Tensor");
   m.def("linear_cfg(Tensor codes, Tensor delta, Tensor w, Tensor w_scale, Tensor? bias, int wbits, int kind, "
-        "int p0, int p1, int p2, ScalarType? out_dtype=None) -> Tensor");
+        "int p0, int p1, int p2, ScalarType? out_dtype=None, int p3=0) -> Tensor");
   m.def("w4a16_cfg(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias, int nt, int split) -> Tensor");
   m.def("build_info() -> str", &build_info);
 }

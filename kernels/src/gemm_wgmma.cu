@@ -169,11 +169,13 @@ struct WTr {
 
 template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
 __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
-    wgmma_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW) {
+    wgmma_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW,
+                 int split, int* __restrict__ ws, int* __restrict__ ctr) {
 #if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
   using C = WTr<WBITS, WGM, WGN, BN, CM, U>;
   constexpr int STAGES = C::STAGES;
   extern __shared__ uint8_t smem_raw[];
+  __shared__ int s_last;
   const uint32_t base = (smem_u32(smem_raw) + 1023u) & ~1023u;
   const uint32_t wun_base = base + STAGES * C::STAGE;
   // full[s] at +8s, empty[s] at +8(STAGES+s), ufull[u] at +8(2 STAGES+u), uempty[u] after those
@@ -186,7 +188,12 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
   const int M = g.M, N = g.N, K = g.K;
   const int m0 = blockIdx.x * C::BMT;
   const int n0 = blockIdx.y * C::BNT;
-  const int KC = (K + 127) / 128;
+  // Split-K (split > 1, no cluster): CTA z of a tile takes 128-channel chunks [c0, c0 + KC) of
+  // the K_all chunks; every loop below runs over its KC chunks, the copies offset by c0.
+  const int K_all = (K + 127) / 128;
+  const int rank = blockIdx.z;
+  const int c0 = (rank * K_all) / split;
+  const int KC = ((rank + 1) * K_all) / split - c0;
 
   if (tid == 0) {
     for (int s = 0; s < STAGES; ++s) {
@@ -228,21 +235,21 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       auto load_w = [&](int slot, int s) {
         const uint32_t dst = base + slot * C::STAGE + C::A_BYTES + crank * C::W_PART;
         const int row = n0 + static_cast<int>(crank) * C::W_ROWS_PART;
-        if constexpr (CM > 1) tma_load_2d_mc(dst, &tmW, s * WCH, row, bar_base + 8 * slot, (1u << CM) - 1);
-        else tma_load_2d(dst, &tmW, s * WCH, row, bar_base + 8 * slot);
+        if constexpr (CM > 1) tma_load_2d_mc(dst, &tmW, (c0 + s) * WCH, row, bar_base + 8 * slot, (1u << CM) - 1);
+        else tma_load_2d(dst, &tmW, (c0 + s) * WCH, row, bar_base + 8 * slot);
       };
       for (int s = 0; s < n_first; ++s) {  // weights do not depend on the previous kernel
         mbar_arrive_expect_tx(bar_base + 8 * s, C::STAGE);  // own activations + every weight part
         load_w(s, s);
       }
       pdl_wait();
-      for (int s = 0; s < n_first; ++s) tma_load_2d(base + s * C::STAGE, &tmA, s * 128, m0, bar_base + 8 * s);
+      for (int s = 0; s < n_first; ++s) tma_load_2d(base + s * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * s);
       for (int s = STAGES; s < KC; ++s) {
         const int slot = s % STAGES;
         mbar_wait(bar_base + 8 * (STAGES + slot), static_cast<uint32_t>((s / STAGES - 1) & 1));
         mbar_arrive_expect_tx(bar_base + 8 * slot, C::STAGE);
         load_w(slot, s);
-        tma_load_2d(base + slot * C::STAGE, &tmA, s * 128, m0, bar_base + 8 * slot);
+        tma_load_2d(base + slot * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * slot);
       }
     } else if (C::PU && tid >= 32) {
       // ---------------------------- unpackers (warps 1..3) -------------------------------------
@@ -307,6 +314,39 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
     }
     wgmma_wait<0>();
     fence_operand(acc);
+    if (split > 1) {
+      // Split-K fix-up: each CTA stores its accumulators to the workspace in register order
+      // (16-byte pieces, consecutive consumer threads adjacent), takes a ticket; the last CTA of
+      // the tile adds the others' partials to its own registers (integer sums: exact in any
+      // order) and runs the epilogue below, then resets the ticket for the next launch.
+      constexpr int R4 = BN / 8;  // int4 pieces per thread
+      const int ct = tid - 128;
+      const size_t tile = static_cast<size_t>(blockIdx.y) * gridDim.x + blockIdx.x;
+      int4* wt = reinterpret_cast<int4*>(ws) + tile * split * (R4 * C::CTH);
+      int4* mine = wt + static_cast<size_t>(rank) * (R4 * C::CTH);
+#pragma unroll
+      for (int r = 0; r < R4; ++r)
+        mine[r * C::CTH + ct] = make_int4(acc[4 * r], acc[4 * r + 1], acc[4 * r + 2], acc[4 * r + 3]);
+      __threadfence();
+      named_bar_sync(2, C::CTH);
+      if (ct == 0) s_last = (atomicAdd(ctr + tile, 1) == split - 1) ? 1 : 0;
+      named_bar_sync(2, C::CTH);
+      if (!s_last) return;
+      __threadfence();
+      for (int q = 0; q < split; ++q) {
+        if (q == rank) continue;
+        const int4* src = wt + static_cast<size_t>(q) * (R4 * C::CTH);
+#pragma unroll
+        for (int r = 0; r < R4; ++r) {
+          const int4 v = __ldcg(src + r * C::CTH + ct);
+          acc[4 * r] += v.x;
+          acc[4 * r + 1] += v.y;
+          acc[4 * r + 2] += v.z;
+          acc[4 * r + 3] += v.w;
+        }
+      }
+      if (ct == 0) ctr[tile] = 0;
+    }
     pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
 
     // ---- epilogue ----------------------------------------------------------------------------
@@ -350,6 +390,9 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
   (void)g;
   (void)tmA;
   (void)tmW;
+  (void)split;
+  (void)ws;
+  (void)ctr;
   __trap();
 #endif
 }
@@ -383,7 +426,7 @@ bool make_map(CUtensorMap* map, const void* ptr, uint64_t row_bytes, uint64_t ro
 }
 
 template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
-cudaError_t launch_t(const GemmArgs& g, cudaStream_t stream, bool pdl) {
+cudaError_t launch_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
   using C = WTr<WBITS, WGM, WGN, BN, CM, U>;
   auto kern = wgmma_kernel<WBITS, WGM, WGN, BN, CM, U>;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
@@ -395,7 +438,7 @@ cudaError_t launch_t(const GemmArgs& g, cudaStream_t stream, bool pdl) {
     return cudaErrorInvalidValue;
   cudaLaunchAttribute attr[2];
   const int mt = (g.M + C::BMT - 1) / C::BMT;
-  cudaLaunchConfig_t cfg = launch_config(dim3((mt + CM - 1) / CM * CM, (g.N + C::BNT - 1) / C::BNT, 1),
+  cudaLaunchConfig_t cfg = launch_config(dim3((mt + CM - 1) / CM * CM, (g.N + C::BNT - 1) / C::BNT, split),
                                          dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
   if constexpr (CM > 1) {  // token tiles past M (grid rounded up to whole clusters) are zero-filled
     attr[cfg.numAttrs].id = cudaLaunchAttributeClusterDimension;
@@ -404,27 +447,29 @@ cudaError_t launch_t(const GemmArgs& g, cudaStream_t stream, bool pdl) {
     attr[cfg.numAttrs].val.clusterDim.z = 1;
     ++cfg.numAttrs;
   }
-  return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW);
+  return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW, split, ws, ctr);
 }
 
 // Instantiated tiles (wgm, wgn, bn): six without a cluster, the three largest also with CM = 2.
 // INT4 weights: U = 0 (consumers unpack, version 3) or U = 1 (unpacker warps, version 4; clusters
 // always use it); int8 weights have nothing to unpack (U = 0).
 template <int WBITS, int U>
-cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, cudaStream_t st, bool pdl) {
+cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaStream_t st, bool pdl) {
+  const int sp = c.split;
   if (c.cm == 2) {
-    if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 2, U>(g, st, pdl);
-    if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 2, U>(g, st, pdl);
-    if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 2, U>(g, st, pdl);
+    if (sp != 1) return cudaErrorInvalidValue;  // split-K is for the cluster-free kernel
+    if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 2, U>(g, 1, ws, ctr, st, pdl);
+    if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 2, U>(g, 1, ws, ctr, st, pdl);
+    if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 2, U>(g, 1, ws, ctr, st, pdl);
     return cudaErrorInvalidValue;
   }
   if (c.cm != 1) return cudaErrorInvalidValue;
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 1, U>(g, st, pdl);
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 1, U>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 1, U>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64, 1, U>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128, 1, U>(g, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64, 1, U>(g, st, pdl);
+  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 1, U>(g, sp, ws, ctr, st, pdl);
+  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 1, U>(g, sp, ws, ctr, st, pdl);
+  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 1, U>(g, sp, ws, ctr, st, pdl);
+  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64, 1, U>(g, sp, ws, ctr, st, pdl);
+  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128, 1, U>(g, sp, ws, ctr, st, pdl);
+  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64, 1, U>(g, sp, ws, ctr, st, pdl);
   return cudaErrorInvalidValue;
 }
 
@@ -439,14 +484,25 @@ bool wgmma_compiled() {
   return attr.binaryVersion >= 90;
 }
 
-cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, cudaStream_t stream, bool pdl) {
+size_t wgmma_tiles(int M, int N, WgmmaCfg c) {
+  const int bmt = 64 * c.wgm, bnt = c.bn * c.wgn;
+  return static_cast<size_t>((M + bmt - 1) / bmt) * ((N + bnt - 1) / bnt);
+}
+size_t wgmma_workspace_words(int M, int N, WgmmaCfg c) {
+  if (c.split <= 1) return 0;
+  return wgmma_tiles(M, N, c) * c.split * static_cast<size_t>(64 * c.wgm) * (c.bn * c.wgn);
+}
+
+cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
   if (g.M == 0 || g.N == 0) return cudaSuccess;
   if (g.K % 32 != 0 || g.K <= 0) return cudaErrorInvalidValue;
+  if (cfg.split < 1 || cfg.split > (g.K + 127) / 128) return cudaErrorInvalidValue;
+  if (cfg.split > 1 && (ws == nullptr || ctr == nullptr)) return cudaErrorInvalidValue;
   if (wbits == 4) {
-    if (cfg.cm == 1 && !cfg.unpackers) return launch_tiles<4, 0>(g, cfg, stream, pdl);
-    return launch_tiles<4, 1>(g, cfg, stream, pdl);
+    if (cfg.cm == 1 && !cfg.unpackers) return launch_tiles<4, 0>(g, cfg, ws, ctr, stream, pdl);
+    return launch_tiles<4, 1>(g, cfg, ws, ctr, stream, pdl);
   }
-  if (wbits == 8) return launch_tiles<8, 0>(g, cfg, stream, pdl);
+  if (wbits == 8) return launch_tiles<8, 0>(g, cfg, ws, ctr, stream, pdl);
   return cudaErrorInvalidValue;
 }
 

@@ -49,6 +49,8 @@ for bits in (4, 8):
         cfg(3, big[0], big[1], wq, s, None, bits, 1, 2, 64, torch.bfloat16)
         cfg(4, big[0], big[1], wq, s, b, bits, 2, 1, 256, torch.bfloat16)  # 2-CTA clusters
         cfg(7, big[0], big[1], wq, s, b, bits, 2, 1, 256, torch.bfloat16)  # unpacker warps
+        cfg(3, codes, delta, wq, s, b, bits, 1, 1, 64, torch.bfloat16, 3)  # split-K across CTAs
+        cfg(7, codes, delta, wq, s, b, bits, 1, 2, 64, torch.bfloat16, 5)
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)

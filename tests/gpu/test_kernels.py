@@ -129,6 +129,7 @@ def _check_linear(y, a, delta, w, s, b, out_dtype):
 GEMM_SHAPES = [  # m, k, n
     (1, 128, 64), (16, 2048, 4096), (16, 96, 100), (7, 160, 1000), (32, 1024, 8192 // 8),
     (33, 1536, 464), (64, 6144, 1536), (64, 4096, 1030), (5, 1056, 96), (64, 32, 64),
+    (41, 1536, 1536), (50, 4096, 1024), (50, 2048, 2560),  # the policies' token counts (split-K wgmma)
 ]
 GEMM_SHAPES_MEDIUM = [(65, 2048, 2048), (130, 1536, 4608 // 4), (256, 1024, 1000), (300, 1056, 520), (1024, 2048, 768)]
 
@@ -228,6 +229,42 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
         _check_linear(y, a, delta, w, s, b, torch.float32)
         if bits == 4 and 7 not in SKIP_KINDS:  # kind 7: INT4 unpacked by the producer warpgroup's warps
             _check_linear(_cfg(a, delta, wq, s, b, bits, 7, wgm, wgn, bn), a, delta, w, s, b, torch.float32)
+
+
+def _cfg_split(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split):
+    if kind in SKIP_KINDS:
+        pytest.skip(f"kind {kind} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    return torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None if b is None else b.to(DEV),
+                                   bits, kind, wgm, wgn, bn, torch.float32, split)
+
+
+@pytest.mark.parametrize("bits,kind", [(4, 3), (4, 7), (8, 3)])
+@pytest.mark.parametrize("wgm,wgn,bn", [(1, 1, 64), (1, 2, 64), (1, 1, 128), (2, 1, 128)])
+@pytest.mark.parametrize("split", [2, 3, 8])
+def test_wgmma_split_k_paths(rng, bits, kind, wgm, wgn, bn, split):
+    """wgmma with K split across CTAs (linear_cfg's p3): partials through the workspace, the
+    last CTA of a tile sums them; ragged chunk counts, several token tiles, N off the tile."""
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    for m, k, n in [(41, 1024, 1000), (50, 4096, 1024), (64, 1056, 200), (130, 2080, 520), (3, 32 * 128 + 96, 72)]:
+        if split > (k + 127) // 128:
+            continue
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+        _check_linear(_cfg_split(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
+    # the same tile twice in a row: the tickets were reset by the last CTA of each tile
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 2048, 1024, bits)
+    for _ in range(2):
+        _check_linear(_cfg_split(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
+
+
+def test_wgmma_split_k_refuses_bad_splits(rng):
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 256, 128, 8)
+    with pytest.raises(RuntimeError, match="split-K"):
+        _cfg_split(a, delta, wq, s, b, 8, 3, 1, 1, 64, 3)  # 3 CTAs for 2 chunks
+    with pytest.raises(RuntimeError, match="split-K"):
+        _cfg_split(a, delta, wq, s, b, 8, 4, 2, 1, 128, 2)  # clusters do not split
 
 
 @pytest.mark.parametrize("bits", [4, 8])
