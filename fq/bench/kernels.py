@@ -229,6 +229,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                     if err:
                         rec["err"] = err
                     out.append(rec)
+                    log("sweeprec " + json.dumps(rec))  # a run cut short keeps what it measured
                 auto = {4: torch.ops.fq.w4a4_linear, 8: torch.ops.fq.w8a8_linear}[bits]
                 it = [0]
 
@@ -240,6 +241,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                 best = min((r for r in out if r["shape"] == name and r["M"] == M and r["bits"] == bits and r["us"]),
                            key=lambda r: r["us"], default=None)
                 out.append({"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": "auto", "us": t})
+                log("sweeprec " + json.dumps(out[-1]))
                 if best:
                     log(f"sweep {name:16s} M={M:5d} W{bits}: auto {t:8.2f} us, best {best['us']:8.2f} us "
                         f"kind={best['kind']} p={best['p']}" + (f" split={best['split']}" if best.get("split") else ""))
