@@ -233,3 +233,23 @@ def test_full_size_configs_and_structure_on_meta():
     for module in list(_quantized_linears(groot, "groot_n17").values()) + list(
             _quantized_linears(pi05, "pi05").values()):
         assert module.in_features % 64 == 0
+
+
+def test_realign_copies_only_misaligned_tensors_and_keeps_ties():
+    """Memory-mapped weights sit at 8-byte offsets; the loader moves them to aligned memory."""
+    from fq.policies.build import _realign_tensors
+
+    g = torch.Generator().manual_seed(11)
+    flat = torch.randn(6 * 5 + 3, generator=g)
+    emb, head = nn.Embedding(6, 5), nn.Linear(5, 6, bias=False)
+    emb.weight = nn.Parameter(flat[3:].view(6, 5))  # 12 bytes past an aligned start
+    head.weight = emb.weight                         # tied
+    model = nn.Sequential(emb, head)
+    model.register_buffer("offs", flat[1:4])
+    model.register_buffer("ok", torch.arange(4.0))
+    before = emb.weight.detach().clone(), model.offs.clone(), model.ok.data_ptr()
+    assert emb.weight.data_ptr() % 64 != 0
+    assert _realign_tensors(model) == 2
+    assert emb.weight.data_ptr() % 64 == 0 and model.offs.data_ptr() % 64 == 0
+    assert head.weight is emb.weight and model.ok.data_ptr() == before[2]
+    assert torch.equal(emb.weight, before[0]) and torch.equal(model.offs, before[1])

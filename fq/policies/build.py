@@ -899,9 +899,30 @@ def load_checkpoint(
         model = _load_pi05(folder, files, source, build, dtype, device)
     if family == "groot_n17":
         model = model.to(device=device, dtype=dtype) if dtype is not None else model.to(device=device)
+    _realign_tensors(model)
     model.eval()
     model._fq_build = {**build, "source": str(hub_id_or_local_path), "revision": revision}
     return model
+
+
+def _realign_tensors(model: nn.Module, alignment: int = 64) -> int:
+    """Copy every parameter and buffer whose data is not ``alignment``-byte aligned into fresh
+    (aligned) memory, in place, keeping tied parameters tied; returns how many were copied.
+
+    Weight files are memory-mapped at 8-byte offsets, and CPU BLAS picks its kernels by operand
+    alignment, so without this a loaded model rounds differently from the model that was saved
+    (seen: one float32 ulp in GR00T's timestep embedding)."""
+    copied = 0
+    for p in model.parameters():
+        if p.device.type == "cpu" and p.data_ptr() % alignment:
+            p.data = p.data.clone()
+            copied += 1
+    for mod in model.modules():
+        for name, b in mod._buffers.items():  # noqa: SLF001
+            if b is not None and b.device.type == "cpu" and b.data_ptr() % alignment:
+                mod._buffers[name] = b.clone()  # noqa: SLF001
+                copied += 1
+    return copied
 
 
 def _load_groot(folder: Path, files: list[Path], source: str):
