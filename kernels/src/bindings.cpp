@@ -142,12 +142,11 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) 
 // which share the unpacked weight tile).
 fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
   if (M <= 64) {
-    // One 64 x 64 tile per CTA; where the tiles leave SMs idle (narrow N), split K across CTAs
-    // up to one CTA per SM, keeping at least two 128-channel stages per CTA.
-    fqk::WgmmaCfg c{1, 1, 64};
-    const int64_t tiles = (N + 63) / 64, kc = (K + 127) / 128;
-    c.split = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>({sms / std::max<int64_t>(tiles, 1), 8, kc / 2})));
-    return c;
+    // One 64 x 64 tile per CTA, unsplit. Split-K across CTAs (linear_cfg's p3) exists for
+    // narrow outputs but has not yet run on a GPU, so the automatic path does not take it; the
+    // candidate rule once it has been swept: split = clamp(sms / tiles, 1, min(8, K chunks / 2)).
+    (void)K;
+    return {1, 1, 64};
   }
   struct Cand { int wgm, wgn, bn, per_sm; double eff8, eff4; };
   const Cand cands[] = {{2, 1, 256, 1, 1.0, 1.0}, {1, 2, 128, 1, 0.95, 0.4}, {2, 1, 128, 1, 0.85, 0.8},

@@ -27,19 +27,6 @@ template <int N>
 FQ_DEV void cp_async_wait() {
   asm volatile("cp.async.wait_group %0;\n" ::"n"(N) : "memory");
 }
-// The same with a run-time count (0 .. 7; larger counts wait for everything).
-FQ_DEV void cp_async_wait_n(int n) {
-  switch (n) {
-    case 7: cp_async_wait<7>(); break;
-    case 6: cp_async_wait<6>(); break;
-    case 5: cp_async_wait<5>(); break;
-    case 4: cp_async_wait<4>(); break;
-    case 3: cp_async_wait<3>(); break;
-    case 2: cp_async_wait<2>(); break;
-    case 1: cp_async_wait<1>(); break;
-    default: cp_async_wait<0>(); break;
-  }
-}
 
 // Programmatic dependent launch (sm_90+). wait: block until the preceding grid in the stream
 // has completed and its writes are visible (no-op when launched without the PDL attribute).

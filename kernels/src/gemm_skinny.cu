@@ -245,22 +245,18 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     }
   };
 
-  // A CTA whose stages all fit the ring (short K, or split-K) issues every stage at once, so
-  // their round trips overlap; otherwise the ring keeps STAGES - 1 stages in flight.
-  const bool at_once = nst <= STAGES;
-  const int pre = at_once ? nst : STAGES - 1;
   pdl_trigger();
   // Weights first: they do not depend on the preceding kernel.
 #pragma unroll
-  for (int s = 0; s < STAGES; ++s) {
-    if (s < pre) load_A(s, s);
-    if (s < STAGES - 1 || at_once) cp_async_commit();
+  for (int s = 0; s < STAGES - 1; ++s) {
+    if (s < nst) load_A(s, s);
+    cp_async_commit();
   }
   pdl_wait();
 #pragma unroll
-  for (int s = 0; s < STAGES; ++s) {
-    if (s < pre) load_B(s, s);
-    if (s < STAGES - 1 || at_once) cp_async_commit();
+  for (int s = 0; s < STAGES - 1; ++s) {
+    if (s < nst) load_B(s, s);
+    cp_async_commit();
   }
 
   Acc acc[NT][4];
@@ -270,12 +266,9 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     for (int c = 0; c < 4; ++c) acc[b][c] = 0;
 
   for (int it = 0; it < nst; ++it) {
-    if (at_once) {
-      cp_async_wait_n(STAGES - 1 - it);  // STAGES groups of activations, stage `it` is the (it+1)-th
-      __syncthreads();
-    } else {
-      cp_async_wait<STAGES - 2>();
-      __syncthreads();
+    cp_async_wait<STAGES - 2>();
+    __syncthreads();
+    {
       const int nx = it + STAGES - 1;
       if (nx < nst) {
         load_A(nx % STAGES, nx);
