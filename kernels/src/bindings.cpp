@@ -140,12 +140,11 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) 
 // The wgmma tile: one 64 x 64 warpgroup tile at M <= 64; above, the fewest tile-waves weighted
 // by a per-tile efficiency measured on the H100 (INT4 favours two consumer warpgroups along M,
 // which share the unpacked weight tile).
-fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
+fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int sms, int wbits) {
   if (M <= 64) {
     // One 64 x 64 tile per CTA, unsplit. Split-K across CTAs (linear_cfg's p3) exists for
     // narrow outputs but has not yet run on a GPU, so the automatic path does not take it; the
     // candidate rule once it has been swept: split = clamp(sms / tiles, 1, min(8, K chunks / 2)).
-    (void)K;
     return {1, 1, 64};
   }
   struct Cand { int wgm, wgn, bn, per_sm; double eff8, eff4; };
@@ -293,7 +292,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
   };
   if (kind == 0) {
     if (auto_takes_wgmma(M, N, Kp, wb) && wgmma_ok(codes)) {
-      wgmma(wgmma_auto(M, N, Kp, sms, wb));
+      wgmma(wgmma_auto(M, N, sms, wb));
     } else {
       skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
     }
@@ -315,7 +314,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
   } else if (kind == 3 || kind == 4 || kind == 7) {
     TORCH_CHECK(wgmma_ok(codes), name, ": the wgmma kernel needs an sm_90 device and an sm_90 build");
-    fqk::WgmmaCfg c = wgmma_auto(M, N, Kp, sms, wb);
+    fqk::WgmmaCfg c = wgmma_auto(M, N, sms, wb);
     if (p0 > 0) c.wgm = static_cast<int>(p0);
     if (p1 > 0) c.wgn = static_cast<int>(p1);
     if (p2 > 0) c.bn = static_cast<int>(p2);

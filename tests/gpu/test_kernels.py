@@ -160,11 +160,11 @@ def test_linear_out_dtypes_and_no_bias(rng, bits, out_dtype):
 SKIP_KINDS = {int(k) for k in os.environ.get("FQ_GPU_SKIP_KINDS", "").split(",") if k.strip()}
 
 
-def _cfg(a, delta, wq, s, b, bits, kind, p0=0, p1=0, p2=0):
+def _cfg(a, delta, wq, s, b, bits, kind, p0=0, p1=0, p2=0, p3=0):
     if kind in SKIP_KINDS:
         pytest.skip(f"kind {kind} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     return torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None if b is None else b.to(DEV),
-                                   bits, kind, p0, p1, p2, torch.float32)
+                                   bits, kind, p0, p1, p2, torch.float32, p3)
 
 
 SKINNY_CFGS = [(2, 1, 1), (2, 1, 3), (4, 2, 8), (8, 4, 1), (8, 4, 4), (8, 2, 2), (4, 1, 5), (2, 2, 2), (2, 4, 3), (4, 4, 1),
@@ -231,13 +231,6 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
             _check_linear(_cfg(a, delta, wq, s, b, bits, 7, wgm, wgn, bn), a, delta, w, s, b, torch.float32)
 
 
-def _cfg_split(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split):
-    if kind in SKIP_KINDS:
-        pytest.skip(f"kind {kind} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
-    return torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None if b is None else b.to(DEV),
-                                   bits, kind, wgm, wgn, bn, torch.float32, split)
-
-
 @pytest.mark.parametrize("bits,kind", [(4, 3), (4, 7), (8, 3)])
 @pytest.mark.parametrize("wgm,wgn,bn", [(1, 1, 64), (1, 2, 64), (1, 1, 128), (2, 1, 128)])
 @pytest.mark.parametrize("split", [2, 3, 8])
@@ -250,11 +243,11 @@ def test_wgmma_split_k_paths(rng, bits, kind, wgm, wgn, bn, split):
         if split > (k + 127) // 128:
             continue
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
-        _check_linear(_cfg_split(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
+        _check_linear(_cfg(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
     # the same tile twice in a row: the tickets were reset by the last CTA of each tile
     a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 2048, 1024, bits)
     for _ in range(2):
-        _check_linear(_cfg_split(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
+        _check_linear(_cfg(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
 
 
 def test_wgmma_split_k_refuses_bad_splits(rng):
@@ -262,9 +255,9 @@ def test_wgmma_split_k_refuses_bad_splits(rng):
         pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
     a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 256, 128, 8)
     with pytest.raises(RuntimeError, match="split-K"):
-        _cfg_split(a, delta, wq, s, b, 8, 3, 1, 1, 64, 3)  # 3 CTAs for 2 chunks
+        _cfg(a, delta, wq, s, b, 8, 3, 1, 1, 64, 3)  # 3 CTAs for 2 chunks
     with pytest.raises(RuntimeError, match="split-K"):
-        _cfg_split(a, delta, wq, s, b, 8, 4, 2, 1, 128, 2)  # clusters do not split
+        _cfg(a, delta, wq, s, b, 8, 4, 2, 1, 128, 2)  # clusters do not split
 
 
 @pytest.mark.parametrize("bits", [4, 8])
