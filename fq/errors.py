@@ -19,3 +19,7 @@ class CalibrationError(FQError):
 
 class KernelUnavailableError(RuntimeError):
     """A quantized module needs a native kernel that is not built or not loadable."""
+
+
+class KernelTuningError(FQError):
+    """A measured kernel dispatch table (fq/kernel_tuning/*.json) is malformed."""

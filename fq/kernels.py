@@ -15,6 +15,15 @@ Ops (``torch.ops.fq.*``):
 - ``w8a8_linear(codes, delta, w int8 [N,K], w_scale, bias?, out_dtype=bf16) -> [M,N]``
 - ``w4a16_linear(x bf16/fp16 [M,K], w_packed, w_scale, bias?) -> [M,N]`` like x
 - ``linear_cfg`` / ``w4a16_cfg``: the same GEMMs with an explicit kernel choice (tests, benchmark)
+- ``set_tuning(device, rows)``: the measured dispatch table (below)
+
+Dispatch. ``w4a4_linear``/``w8a8_linear`` pick their kernel configuration by heuristics tuned on
+the H100 sweeps, except where a *measured dispatch table* names the configuration for the exact
+(device, bits, M, K, N): one JSON file per device in ``fq/kernel_tuning/`` (written by
+``python -m fq.bench kernels --sweep --tune-out FILE``), installed when the extension loads
+(``FQ_KERNEL_TUNING``: other files, separated by ``os.pathsep``, or ``off``). Every
+configuration computes the same integer sums and the same epilogue, so the table changes the
+speed only, never a bit of the output.
 
 Weights are read in the documented checkpoint layout (``fq.quant.pack_int4``); there is no
 re-ordered copy, so :func:`prepare_weight` only moves a tensor to the device, contiguous.
@@ -30,10 +39,11 @@ from pathlib import Path
 
 import torch
 
-from .errors import KernelUnavailableError
+from .errors import KernelTuningError, KernelUnavailableError
 
 OPS = ("prologue", "w4a4_linear", "w8a8_linear", "w4a16_linear", "linear_cfg", "w4a16_cfg")
 REPO = Path(__file__).resolve().parents[1]
+TUNING_DIR = Path(__file__).resolve().with_name("kernel_tuning")
 BUILD_HINT = "build them with `kernels/build.sh` (docs/kernels.md), or point FQ_KERNELS_LIB at a built libfq_kernels.so"
 
 _lock = threading.Lock()
@@ -100,7 +110,77 @@ def load() -> Path:
             _state["error"] = f"fq CUDA kernels at {path} failed to load ({ex}); rebuild: {BUILD_HINT}"
             raise KernelUnavailableError(_state["error"]) from ex
         _state.update(loaded=True, path=path, archs=_built_archs(path))
-        return path
+    install_tuning()
+    return path
+
+
+# ---- The measured dispatch table ------------------------------------------------------------------
+_TUNING_FIELDS = ("bits", "M", "K", "N", "kind", "p")
+
+
+def tuning_files() -> list[Path]:
+    """The dispatch-table files :func:`load` installs: ``FQ_KERNEL_TUNING`` (paths separated by
+    ``os.pathsep``; ``off`` for none) or every ``fq/kernel_tuning/*.json``."""
+    env = os.environ.get("FQ_KERNEL_TUNING")
+    if env is None:
+        return sorted(TUNING_DIR.glob("*.json"))
+    if env.strip().lower() in ("", "0", "off", "none"):
+        return []
+    return [Path(p) for p in env.split(os.pathsep) if p.strip()]
+
+
+def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
+    """(device name, rows) of one dispatch-table file; each row is (bits, M, K, N, kind, p0, p1,
+    p2, p3) with p3 the wgmma split (0: none). Raises KernelTuningError naming the file and the
+    entry at fault."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as ex:
+        raise KernelTuningError(f"{path}: cannot read the kernel dispatch table ({ex})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("device"), str) or not isinstance(doc.get("configs"), list):
+        raise KernelTuningError(f"{path}: a dispatch table is an object with 'device' (a string) and 'configs' (a list)")
+    rows = []
+    for i, e in enumerate(doc["configs"]):
+        where = f"{path}: configs[{i}]"
+        if not isinstance(e, dict) or any(f not in e for f in _TUNING_FIELDS):
+            raise KernelTuningError(f"{where}: needs the fields {', '.join(_TUNING_FIELDS)}")
+        p, split = e["p"], e.get("split", 0)
+        ints = [e[f] for f in _TUNING_FIELDS[:5]] + (p if isinstance(p, list) else [None]) + [split]
+        if len(ints) != 9 or not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
+            raise KernelTuningError(f"{where}: bits, M, K, N, kind and split are integers, p a list of 3 integers")
+        if ints[0] not in (4, 8):
+            raise KernelTuningError(f"{where}: bits must be 4 or 8, got {ints[0]}")
+        if min(ints[1:4]) <= 0:
+            raise KernelTuningError(f"{where}: M, K and N must be positive")
+        if not 1 <= ints[4] <= 8:
+            raise KernelTuningError(f"{where}: unknown kernel kind {ints[4]} (linear_cfg kinds are 1-8)")
+        rows.append(tuple(ints))
+    return doc["device"], rows
+
+
+def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
+    """Install the dispatch tables of ``files`` (default :func:`tuning_files`) into the loaded
+    extension, replacing what it held for their devices; ``files=[]`` clears every device's
+    table. Returns the number of entries per device name."""
+    if not _state["loaded"]:
+        load()
+    files = tuning_files() if files is None else files
+    per_device: dict[str, list[tuple[int, ...]]] = {}
+    for f in files:
+        dev, rows = read_tuning(f)
+        per_device.setdefault(dev, []).extend(rows)
+    if not hasattr(torch.ops.fq, "set_tuning"):
+        if per_device:
+            raise KernelUnavailableError(f"the fq kernels at {_state['path']} predate the dispatch table "
+                                         f"({', '.join(map(str, files))}): {BUILD_HINT}")
+        return {}
+    with _lock:
+        for dev in set(_state.get("tuned", {})) | set(per_device):
+            rows = per_device.get(dev, [])
+            torch.ops.fq.set_tuning(dev, [v for r in rows for v in r])
+        _state["tuned"] = {d: len(r) for d, r in per_device.items()}
+    return dict(_state["tuned"])
 
 
 def _arch_ok(device: torch.device | int | None = None) -> tuple[bool, str]:

@@ -250,6 +250,46 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
     return out
 
 
+def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03) -> list[dict]:
+    """Dispatch-table entries (:func:`fq.kernels.read_tuning`'s format) from a sweep: for each
+    (bits, M, K, N) the fastest explicit configuration, kept where it beats the heuristic choice
+    ("auto", timed in the same run) by more than ``min_gain``; elsewhere the heuristic stays."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in sweep:
+        groups.setdefault((r["bits"], r["M"], r["K"], r["N"]), []).append(r)
+    out = []
+    for (bits, M, K, N), recs in sorted(groups.items()):
+        auto = next((r["us"] for r in recs if r["kind"] == "auto" and r.get("us")), None)
+        timed = [r for r in recs if r["kind"] != "auto" and r.get("us") and not r.get("err")]
+        if auto is None or not timed:
+            continue
+        best = min(timed, key=lambda r: r["us"])
+        if best["us"] < auto * (1.0 - min_gain):
+            out.append({"bits": bits, "M": M, "K": K, "N": N, "kind": best["kind"], "p": list(best["p"]),
+                        "split": best.get("split", 0), "us": round(best["us"], 3), "auto_us": round(auto, 3),
+                        "shape": best["shape"]})
+    return out
+
+
+def write_tuning(path: Path, entries: list[dict], device: str, meta: dict) -> dict:
+    """Merge ``entries`` into the dispatch table at ``path`` (same device: an entry of the same
+    bits, M, K, N is replaced; another device's file is refused) and write it."""
+    doc = {"device": device, "configs": []}
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("device") != device:
+            raise ValueError(f"{path}: holds the dispatch table of {old.get('device')!r}, not {device!r}")
+        doc = old
+    key = lambda e: (e["bits"], e["M"], e["K"], e["N"])  # noqa: E731
+    merged = {key(e): e for e in doc["configs"]}
+    merged.update({key(e): e for e in entries})
+    doc["configs"] = [merged[k] for k in sorted(merged)]
+    doc.setdefault("measured", []).append(meta)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    return doc
+
+
 def w4a16_rows(bw, log=print, shapes=((1536, 3072), (1536, 9216)), ms=(1, 8, 32)):
     """Weight-only INT4 against BF16; by default AdaLN-modulation-like shapes (GR00T DiT:
     1536 -> 2 x 1536 or 6 x 1536)."""
@@ -428,7 +468,13 @@ def main(argv=None) -> int:
     ap.add_argument("--no-rows", action="store_true", help="skip the main table (with --sweep: tune only)")
     ap.add_argument("--policy-shapes", default="", help="comma-separated policy-bench JSON files: also time their "
                     "fq arms' recorded GEMM launches (exact M, K, N) and total them per call")
+    ap.add_argument("--no-tuning", action="store_true", help="time the heuristic dispatch, without the measured "
+                    "dispatch table (fq/kernel_tuning)")
+    ap.add_argument("--tune-out", default="", help="with --sweep: merge the configurations that beat the heuristic "
+                    "dispatch into this dispatch-table file (implies --no-tuning)")
     args = ap.parse_args(argv)
+    if args.tune_out and not args.sweep:
+        ap.error("--tune-out needs --sweep")
     # read first: a bad file fails before any GPU time is spent
     policy_sets = policy_gemm_shapes(args.policy_shapes.split(",")) if args.policy_shapes else {}
     shapes = select_shapes(args.shapes)
@@ -437,11 +483,12 @@ def main(argv=None) -> int:
         return 2
     from fq import kernels
     kernels.require("w4a4_linear")
+    tuned = kernels.install_tuning([]) if (args.no_tuning or args.tune_out) else kernels.install_tuning()
     torch.backends.cuda.matmul.allow_tf32 = False
     props = torch.cuda.get_device_properties(0)
     ms = [int(m) for m in args.ms.split(",") if m]
     print(f"device {props.name} SMs {props.multi_processor_count} L2 {getattr(props, 'L2_cache_size', None)} "
-          f"kernels {kernels.build_info()} torch {torch.__version__}", flush=True)
+          f"kernels {kernels.build_info()} torch {torch.__version__} dispatch table {tuned or 'none'}", flush=True)
     bw = copy_bandwidth()
     rate = int8_rate()
     print(f"copy bandwidth {bw:.3f} TB/s (read+write); int8 torch._int_mm 8192^3 {rate:.0f} TOPS", flush=True)
@@ -457,7 +504,7 @@ def main(argv=None) -> int:
            "torch": torch.__version__,
            "kernels": kernels.build_info(), "copy_TBps": bw, "int8_TOPS": rate,
            "method": "CUDA graph of 60 calls, median of 7 replays, 6 weight copies rotated", "rows": rows,
-           "w4a16": w4a16, "sweep": sweep, "policy_shapes": pol, "targets": tg}
+           "w4a16": w4a16, "sweep": sweep, "policy_shapes": pol, "targets": tg, "dispatch_table": tuned}
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     # without the main table the file must not replace the day's full run
@@ -473,6 +520,14 @@ def main(argv=None) -> int:
         print(f"{name}: quantized projections per call {p['fq_ms_per_call']:.2f} ms in {p['launches']} launches, "
               f"cuBLAS BF16 {p['bf16_ms_per_call']:.2f} ms ({p['bf16_over_fq']:.2f}x)")
     print(f"wrote {path}")
+    if args.tune_out:
+        entries = tuning_from_sweep(sweep)
+        doc = write_tuning(Path(args.tune_out), entries, props.name,
+                           {"date": date, "commit": res["commit"], "source": path.name, "entries": len(entries)})
+        for e in entries:
+            print(f"tuned {e['shape']:16s} M={e['M']:5d} W{e['bits']}: kind {e['kind']} p={e['p']} split={e['split']} "
+                  f"{e['us']:.2f} us (heuristic {e['auto_us']:.2f} us)")
+        print(f"dispatch table {args.tune_out}: {len(doc['configs'])} entries ({len(entries)} from this run)")
     return 0
 
 

@@ -8,10 +8,13 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <array>
 #include <cmath>
 #include <cstdlib>
+#include <map>
 #include <mutex>
 #include <string>
+#include <tuple>
 
 #include "api.h"
 
@@ -171,6 +174,45 @@ bool auto_takes_wgmma(int64_t M, int64_t N, int64_t K, int wbits) {
   return M > 64 || (M > 32 && (N > 4096 || (wbits == 8 && K < 12288)));
 }
 
+// The measured dispatch table (fq/kernel_tuning/*.json, installed by fq/kernels.py at load):
+// for an exact (device name, weight bits, M, K, N) the configuration a sweep found fastest on that
+// device; kind 0 takes it before the heuristics above. Rows: bits, M, K, N, kind, p0, p1, p2, p3.
+using TunedKey = std::tuple<std::string, int64_t, int64_t, int64_t, int64_t>;
+using TunedCfg = std::array<int64_t, 5>;
+std::mutex g_tuned_mu;
+std::map<TunedKey, TunedCfg>& tuned_table() {
+  static std::map<TunedKey, TunedCfg> t;
+  return t;
+}
+
+// Replace the table's entries for one device name; returns how many it now holds for it.
+int64_t set_tuning(std::string device, at::IntArrayRef rows) {
+  TORCH_CHECK(rows.size() % 9 == 0, "fq::set_tuning: rows must hold 9 integers each, got ", rows.size());
+  std::lock_guard<std::mutex> lock(g_tuned_mu);
+  auto& t = tuned_table();
+  for (auto it = t.begin(); it != t.end();) it = std::get<0>(it->first) == device ? t.erase(it) : std::next(it);
+  for (size_t i = 0; i < rows.size(); i += 9) {
+    const int64_t* r = &rows[i];
+    TORCH_CHECK(r[0] == 4 || r[0] == 8, "fq::set_tuning: row ", i / 9, ": bits must be 4 or 8, got ", r[0]);
+    TORCH_CHECK(r[1] > 0 && r[2] > 0 && r[3] > 0, "fq::set_tuning: row ", i / 9, ": M, K, N must be positive");
+    TORCH_CHECK(r[4] >= 1 && r[4] <= 8, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
+    t[TunedKey{device, r[0], r[1], r[2], r[3]}] = TunedCfg{r[4], r[5], r[6], r[7], r[8]};
+  }
+  int64_t n = 0;
+  for (const auto& kv : t) n += std::get<0>(kv.first) == device;
+  return n;
+}
+
+bool tuned_config(const Tensor& t, int64_t bits, int64_t M, int64_t K, int64_t N, TunedCfg* out) {
+  std::lock_guard<std::mutex> lock(g_tuned_mu);
+  const auto& tab = tuned_table();
+  if (tab.empty()) return false;
+  const auto it = tab.find(TunedKey{at::cuda::getDeviceProperties(t.get_device())->name, bits, M, K, N});
+  if (it == tab.end()) return false;
+  *out = it->second;
+  return true;
+}
+
 // Ticket counters of the split-K fix-up: one int per output tile, zero between launches (the
 // last CTA of a tile resets its counter). Allocated once per device, outside graph capture.
 constexpr size_t kMaxTickets = 1 << 16;
@@ -254,6 +296,10 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
   const at::ScalarType odt = out_dtype.has_value() ? *out_dtype : at::kBFloat16;
   Tensor out = at::empty({M, N}, codes.options().dtype(odt));
   if (M == 0 || N == 0) return out;
+  TunedCfg tc{};
+  if (kind == 0 && tuned_config(codes, wbits, M, K, N, &tc)) {
+    kind = tc[0]; p0 = tc[1]; p1 = tc[2]; p2 = tc[3]; p3 = tc[4];
+  }
   // Fast paths need K % 32 == 0 (16-byte rows); pad with zero codes otherwise (exact, slower).
   int64_t Kp = K;
   if (K % 32 != 0) {
@@ -422,6 +468,7 @@ TORCH_LIBRARY(fq, m) {
         "int p0, int p1, int p2, ScalarType? out_dtype=None, int p3=0) -> Tensor");
   m.def("w4a16_cfg(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias, int nt, int split) -> Tensor");
   m.def("build_info() -> str", &build_info);
+  m.def("set_tuning(str device, int[] rows) -> int", &set_tuning);
 }
 
 TORCH_LIBRARY_IMPL(fq, CUDA, m) {
