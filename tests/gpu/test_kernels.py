@@ -356,6 +356,44 @@ def test_compute_sanitizer_memcheck():
     assert "sanitize_kernels: ok" in proc.stdout, tail
 
 
+def _kernel_names(fn):
+    from torch.profiler import ProfilerActivity, profile
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        out = fn()
+        torch.cuda.synchronize()
+    return out, [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+def test_dispatch_table_is_taken_and_changes_no_bit(rng, bits, tmp_path):
+    """An entry of the measured dispatch table (fq.kernels.install_tuning) sends exactly its
+    (device, bits, M, K, N) to the named configuration: here the wgmma kernel at 16 tokens, where
+    the heuristics take the small-M kernel; the output bits stay those of the reference, and
+    another M, or clearing the table, goes back to the heuristics."""
+    import json
+    m, k, n = 16, 1024, 512
+    a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+    args = [t.to(DEV) for t in (a, delta, wq, s, b)]
+    op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
+    table = tmp_path / "t.json"
+    table.write_text(json.dumps({"device": torch.cuda.get_device_name(), "configs": [
+        {"bits": bits, "M": m, "K": k, "N": n, "kind": 3, "p": [1, 1, 64], "split": 2}]}))
+    try:
+        assert kernels.install_tuning([table]) == {torch.cuda.get_device_name(): 1}
+        y, names = _kernel_names(lambda: op(*args, out_dtype=torch.float32))
+        _check_linear(y, a, delta, w, s, b, torch.float32)
+        assert any("wgmma" in nm for nm in names) and not any("skinny" in nm for nm in names), names
+        a2, d2 = args[0][:m - 1], args[1][:m - 1]  # M = 15: not in the table
+        y2, names2 = _kernel_names(lambda: op(a2, d2, *args[2:], out_dtype=torch.float32))
+        assert torch.equal(y2, y[:m - 1]) and not any("wgmma" in nm for nm in names2), names2
+        kernels.install_tuning([])
+        y3, names3 = _kernel_names(lambda: op(*args, out_dtype=torch.float32))
+        assert torch.equal(y3, y) and not any("wgmma" in nm for nm in names3), names3
+    finally:
+        kernels.install_tuning()
+
+
 def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
     """q/k/v behind one SitePrologue, under torch.compile (CUDA graphs): one prologue kernel per
     call (fq.compile_passes merges the consumers' identical prologue calls), same outputs."""

@@ -1,0 +1,100 @@
+"""The measured kernel dispatch table on CPU: reading and validating its files, choosing its
+entries from a sweep, merging runs into one file. (That the extension takes an entry is a GPU
+test: tests/gpu/test_kernels.py::test_dispatch_table_is_taken_and_changes_no_bit.)"""
+import json
+
+import pytest
+
+from fq import kernels
+from fq.bench import kernels as kb
+from fq.errors import KernelTuningError
+
+DEV = "NVIDIA H100 80GB HBM3"
+
+
+def _rec(kind, us, p=(8, 2, 1), split=0, M=41, K=1536, N=1536, bits=4, err=None):
+    r = {"shape": "n17.dit.o", "M": M, "K": K, "N": N, "bits": bits, "kind": kind, "p": list(p), "us": us}
+    if split:
+        r["split"] = split
+    if err:
+        r["err"] = err
+    return r
+
+
+def test_read_tuning_returns_rows_in_the_extension_order(tmp_path):
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps({"device": DEV, "configs": [
+        {"bits": 4, "M": 41, "K": 1536, "N": 6144, "kind": 3, "p": [1, 2, 64], "split": 3},
+        {"bits": 8, "M": 50, "K": 2048, "N": 1024, "kind": 1, "p": [8, 4, 2]}]}))
+    dev, rows = kernels.read_tuning(f)
+    assert dev == DEV
+    assert rows == [(4, 41, 1536, 6144, 3, 1, 2, 64, 3), (8, 50, 2048, 1024, 1, 8, 4, 2, 0)]
+
+
+@pytest.mark.parametrize("doc, says", [
+    ("{not json", "cannot read"),
+    ({"configs": []}, "'device'"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1}]}, "configs[0]: needs the fields"),
+    ({"device": DEV, "configs": [{"bits": 5, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "bits must be 4 or 8"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 0, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "positive"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 9, "p": [2, 1, 1]}]}, "kind 9"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1]}]}, "list of 3"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 1.5, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "integers"),
+])
+def test_read_tuning_names_the_file_and_the_entry_at_fault(tmp_path, doc, says):
+    f = tmp_path / "bad.json"
+    f.write_text(doc if isinstance(doc, str) else json.dumps(doc))
+    with pytest.raises(KernelTuningError) as ex:
+        kernels.read_tuning(f)
+    assert str(f) in str(ex.value) and says in str(ex.value)
+
+
+def test_tuning_files_follow_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv("FQ_KERNEL_TUNING", raising=False)
+    assert kernels.tuning_files() == sorted(kernels.TUNING_DIR.glob("*.json"))
+    monkeypatch.setenv("FQ_KERNEL_TUNING", "off")
+    assert kernels.tuning_files() == []
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    monkeypatch.setenv("FQ_KERNEL_TUNING", f"{a}:{b}")
+    assert kernels.tuning_files() == [a, b]
+
+
+def test_the_shipped_tables_are_valid():
+    for f in sorted(kernels.TUNING_DIR.glob("*.json")):
+        dev, rows = kernels.read_tuning(f)
+        assert dev and rows, f
+
+
+def test_tuning_from_sweep_keeps_only_clear_wins_over_the_heuristic():
+    sweep = [
+        _rec(1, 9.0), _rec(3, 5.0, p=(1, 1, 64), split=4), _rec(7, 4.0, p=(1, 1, 64), split=6, err="refused"),
+        _rec("auto", 9.1),
+        # within min_gain of the heuristic: no entry
+        _rec(1, 6.0, N=6144), _rec(3, 5.95, p=(1, 2, 64), N=6144), _rec("auto", 6.05, N=6144),
+        # W8 of the first shape: the heuristic is already the fastest
+        _rec(1, 7.0, bits=8), _rec("auto", 6.9, bits=8),
+        # no heuristic timing (run cut short): no entry
+        _rec(3, 1.0, K=6144),
+    ]
+    got = kb.tuning_from_sweep(sweep, min_gain=0.03)
+    assert got == [{"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 3, "p": [1, 1, 64], "split": 4,
+                    "us": 5.0, "auto_us": 9.1, "shape": "n17.dit.o"}]
+
+
+def test_write_tuning_merges_runs_and_refuses_another_device(tmp_path):
+    f = tmp_path / "h100.json"
+    e1 = {"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 3, "p": [1, 1, 64], "split": 4}
+    e2 = {"bits": 4, "M": 50, "K": 1024, "N": 2560, "kind": 1, "p": [8, 2, 2], "split": 0}
+    kb.write_tuning(f, [e1], DEV, {"date": "d1"})
+    e1b = dict(e1, split=6)
+    doc = kb.write_tuning(f, [e2, e1b], DEV, {"date": "d2"})
+    assert doc["configs"] == [e1b, e2] and [m["date"] for m in doc["measured"]] == ["d1", "d2"]
+    dev, rows = kernels.read_tuning(f)
+    assert dev == DEV and rows == [(4, 41, 1536, 1536, 3, 1, 1, 64, 6), (4, 50, 1024, 2560, 1, 8, 2, 2, 0)]
+    with pytest.raises(ValueError, match="NVIDIA H200"):
+        kb.write_tuning(f, [e2], "NVIDIA H200", {})
+
+
+def test_tune_out_needs_a_sweep(tmp_path):
+    with pytest.raises(SystemExit):
+        kb.main(["--tune-out", str(tmp_path / "t.json")])
