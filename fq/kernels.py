@@ -180,7 +180,13 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
             rows = per_device.get(dev, [])
             torch.ops.fq.set_tuning(dev, [v for r in rows for v in r])
         _state["tuned"] = {d: len(r) for d, r in per_device.items()}
+        _state["tuning_files"] = [str(f) for f in files]
     return dict(_state["tuned"])
+
+
+def tuning_state() -> dict:
+    """The installed dispatch table: entries per device name and the files they came from."""
+    return {"entries": dict(_state.get("tuned", {})), "files": list(_state.get("tuning_files", []))}
 
 
 def _arch_ok(device: torch.device | int | None = None) -> tuple[bool, str]:

@@ -385,6 +385,9 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["sites"] = len(res.sites)
                 # deployment layout: one GEMM per site for its consumers (q/k/v, gate/up)
                 rec["fused_site_gemms"] = fuse_site_gemms(model)
+                if dev.type == "cuda":  # which measured dispatch entries the kernels hold (fq/kernel_tuning)
+                    from .. import kernels
+                    rec["dispatch_table"] = kernels.tuning_state()
                 # correctness gate: at every quantized linear of one observation-to-action call,
                 # the kernel path against the reference path of the same quantized policy on the
                 # same input; the end-to-end difference of the actions is recorded beside it
