@@ -180,7 +180,9 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
             rows = per_device.get(dev, [])
             torch.ops.fq.set_tuning(dev, [v for r in rows for v in r])
         _state["tuned"] = {d: len(r) for d, r in per_device.items()}
-        _state["tuning_files"] = [str(f) for f in files]
+        # named relative to the checkout (results must not carry this machine's paths)
+        _state["tuning_files"] = [str(Path(f).resolve().relative_to(REPO)) if Path(f).resolve().is_relative_to(REPO)
+                                  else Path(f).name for f in files]
     return dict(_state["tuned"])
 
 
