@@ -482,6 +482,8 @@ def main(argv=None) -> int:
         print("fq.bench kernels: needs a CUDA device", file=sys.stderr)
         return 2
     from fq import kernels
+
+    from ..report import checkout_commit
     kernels.require("w4a4_linear")
     tuned = kernels.install_tuning([]) if (args.no_tuning or args.tune_out) else kernels.install_tuning()
     torch.backends.cuda.matmul.allow_tf32 = False
@@ -494,12 +496,22 @@ def main(argv=None) -> int:
     print(f"copy bandwidth {bw:.3f} TB/s (read+write); int8 torch._int_mm 8192^3 {rate:.0f} TOPS", flush=True)
     rows = [] if args.no_rows else run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
     skip = {int(k) for k in args.skip_kinds.split(",") if k.strip()}
-    sweep = run_sweep(shapes, ms, skip_kinds=skip) if args.sweep else []
+    sweep = []
+    for name, kn in shapes.items() if args.sweep else ():
+        part = run_sweep({name: kn}, ms, skip_kinds=skip)
+        sweep += part
+        if args.tune_out:  # after every shape: a run the lease cuts short keeps its entries
+            entries = tuning_from_sweep(part)
+            write_tuning(Path(args.tune_out), entries, props.name,
+                         {"date": _dt.date.today().isoformat(), "commit": checkout_commit(), "shape": name,
+                          "ms": ms, "entries": len(entries)})
+            for e in entries:
+                print(f"tuned {e['shape']:16s} M={e['M']:5d} W{e['bits']}: kind {e['kind']} p={e['p']} "
+                      f"split={e['split']} {e['us']:.2f} us (heuristic {e['auto_us']:.2f} us)", flush=True)
     w4a16 = [] if args.no_w4a16 else w4a16_rows(bw)
     pol = run_policy_shapes(policy_sets, bw, rate) if policy_sets else {}
     tg = targets(rows)
     date = _dt.date.today().isoformat()
-    from ..report import checkout_commit
     res = {"device": props.name, "date": date, "commit": checkout_commit(), "sms": props.multi_processor_count,
            "torch": torch.__version__,
            "kernels": kernels.build_info(), "copy_TBps": bw, "int8_TOPS": rate,
@@ -521,13 +533,7 @@ def main(argv=None) -> int:
               f"cuBLAS BF16 {p['bf16_ms_per_call']:.2f} ms ({p['bf16_over_fq']:.2f}x)")
     print(f"wrote {path}")
     if args.tune_out:
-        entries = tuning_from_sweep(sweep)
-        doc = write_tuning(Path(args.tune_out), entries, props.name,
-                           {"date": date, "commit": res["commit"], "source": path.name, "entries": len(entries)})
-        for e in entries:
-            print(f"tuned {e['shape']:16s} M={e['M']:5d} W{e['bits']}: kind {e['kind']} p={e['p']} split={e['split']} "
-                  f"{e['us']:.2f} us (heuristic {e['auto_us']:.2f} us)")
-        print(f"dispatch table {args.tune_out}: {len(doc['configs'])} entries ({len(entries)} from this run)")
+        print(f"dispatch table {args.tune_out}: {len(kernels.read_tuning(args.tune_out)[1])} entries")
     return 0
 
 

@@ -6,7 +6,8 @@
 # pi0.5's expert at 50 and its prefix at 712) and merges the configurations that beat the
 # heuristic dispatch into TABLE.json (python -m fq.bench kernels --sweep --tune-out; the
 # per-record log lines keep what a cut-short run measured). Logs go to $OUT; SKIP_KINDS (kinds
-# the smoke run saw fault) and PART_S (seconds per sweep, default 120) may be set.
+# the smoke run saw fault), PART_S (seconds per sweep, default 120) and MS (the token counts to
+# sweep, default "41 50 167 712") may be set. The table is rewritten after every shape.
 set -uo pipefail
 table="${1:?usage: tools/device/tune_dispatch.sh TABLE.json}"
 OUT="${OUT:-/tmp/fq_out}"
@@ -20,6 +21,7 @@ sweeps=(
 )
 for s in "${sweeps[@]}"; do
   m="${s%% *}"; shapes="${s#* }"
+  [[ " ${MS:-41 50 167 712} " == *" $m "* ]] || continue
   t0=$(date +%s)
   timeout "${PART_S:-120}" python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep --tune-out "$table" \
     --skip-kinds "${SKIP_KINDS:-}" --shapes "$shapes" --ms "$m" --out "$OUT/sweep-m$m" > "$OUT/sweep-m$m.log" 2>&1
