@@ -82,6 +82,7 @@ def save_quantized(out_dir: str | Path, model: nn.Module, sites: list[QuantizedS
                                        "out": m.out_features, "bias": m.bias is not None,
                                        "compute_dtype": str(m.weight.dtype).removeprefix("torch.")})
             # own copies: after fq.qlinear.fuse_site_gemms these are views of one stacked buffer
+            # (a SiteGemm's or a SiteWeightOnly's); the stacked layout itself is never saved
             tensors[f"{name}/weight_codes"] = m.weight_codes.detach().to("cpu", copy=True)
             tensors[f"{name}/weight_scale"] = m.weight_scale.detach().to("cpu", copy=True)
             if m.bias is not None:
@@ -156,6 +157,7 @@ def load_quantized(ckpt_dir: str | Path, model: nn.Module, *, preset=None, sourc
             if c["kind"] == "quant":
                 mod = QuantLinear(c["name"], codes, t[f"{c['name']}/weight_scale"], bias, c["bits"], prologue, dtype)
             else:
-                mod = WeightOnlyLinear(c["name"], codes, t[f"{c['name']}/weight_scale"], bias, c["bits"], backend, dtype)
+                mod = WeightOnlyLinear(c["name"], codes, t[f"{c['name']}/weight_scale"], bias, c["bits"], backend, dtype,
+                                       site=site)
             replace_module(model, c["name"], mod)
     return meta

@@ -122,7 +122,8 @@ def quantize_site(site: Site, stats: SiteStatistics, cfg: SiteConfig, backend: s
                                            block_size=cfg.gptq_block_size, act_order=cfg.act_order)
             else:
                 codes, scales = quantize_weight_rtn(c.weight.detach(), cfg.bits)
-            modules[c.name] = WeightOnlyLinear(c.name, codes, scales, c.bias, cfg.bits, backend, c.weight.dtype)
+            modules[c.name] = WeightOnlyLinear(c.name, codes, scales, c.bias, cfg.bits, backend, c.weight.dtype,
+                                               site=site.name)
         return QuantizedSite(site.name, site.channels, cfg, None, modules, Transform.identity(), 1.0, False,
                              stats.spread_audit())
 

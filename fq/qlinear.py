@@ -6,6 +6,8 @@
 - :class:`SiteGemm`      eq. (integer) for all consumers of a site in one GEMM (their weight
   rows stacked; :func:`fuse_site_gemms` builds them for deployment).
 - :class:`WeightOnlyLinear` W4A16: float activations times dequantized INT4 weights.
+- :class:`SiteWeightOnly` the weight-only form for all consumers of a site in one GEMV (their
+  rows stacked; :func:`fuse_site_gemms` builds these too: the AdaLN/adaRMS modulation linears).
 - :class:`FoldedLinear`  the float transformed projection W~ (T x) + b (no rounding), used to
   check Prop. 1 on whole policies.
 
@@ -286,16 +288,193 @@ class SiteGemm(nn.Module):
         return f"bits={self.bits}, in={self.in_features}, columns={self.columns}"
 
 
+def _weight_only_reference(x: torch.Tensor, packed: torch.Tensor, scale: torch.Tensor,
+                           bias: torch.Tensor | None, bits: int) -> torch.Tensor:
+    """y = x (s_j qW_j)^T + b (eq. integer's weight-only form) in float32, float64 for float64 x."""
+    codes = unpack_int4(packed) if bits == 4 else packed
+    wd = torch.float64 if x.dtype == torch.float64 else torch.float32
+    w = codes.to(wd) * scale.to(wd).unsqueeze(1)
+    y = x.to(wd) @ w.T
+    if bias is not None:
+        y = y + bias.to(wd)
+    return y.to(x.dtype)
+
+
+def _weight_only_kernel(owner: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The same by the fq W4A16 kernel on ``owner``'s packed INT4 buffers (one launch)."""
+    from . import kernels
+    return kernels.w4a16_linear(x.reshape(-1, owner.in_features), owner.weight_codes, owner.weight_scale,
+                                owner.bias).reshape(*x.shape[:-1], owner.out_features).to(x.dtype)
+
+
+class WeightOnlyLinear(nn.Module):
+    """W4A16: float activations, y = x (s_j qW_j)^T + b (GR00T and pi0.5 AdaLN/adaRMS modulation).
+
+    ``site``: the name of the site this consumer belongs to (its consumers all read one input
+    tensor); :func:`fuse_site_gemms` stacks the consumers of one site into a
+    :class:`SiteWeightOnly`. It is not part of the checkpoint (the loader passes the site name
+    its layout already records)."""
+
+    def __init__(self, name: str, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None,
+                 bits: int = 4, backend: str = "auto", compute_dtype: torch.dtype = torch.float32,
+                 site: str | None = None):
+        super().__init__()
+        qmax(bits, name)
+        self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
+        self.name = name
+        self.site = site
+        self.bits = bits
+        self.backend = backend
+        self._op_checked = False
+        self.out_features, self.in_features = codes.shape
+        self.register_buffer("weight_codes", pack_int4(codes) if bits == 4 else codes.clone())
+        self.register_buffer("weight_scale", scales.detach().to(torch.float32).clone())
+        self.register_buffer("bias", None if bias is None else bias.detach().to(torch.float32).clone())
+        # this consumer's output columns in its site's SiteWeightOnly (set by fuse_site_gemms),
+        # held here rather than looked up by name (see QuantLinear.columns)
+        self.columns: tuple[int, int] | None = None
+        self.stacked: SiteWeightOnly | None = None
+
+    def _apply(self, fn, recurse=True):
+        # as QuantLinear._apply: the stacked module (a child) first, then these buffers re-viewed
+        super()._apply(fn, recurse)
+        self.view_stacked()
+        return self
+
+    @property
+    def stacked_gemv(self) -> "SiteWeightOnly | None":
+        """The site's stacked weight-only module this consumer reads its columns from, or None."""
+        stack = self._modules.get("stacked")
+        return stack if stack is not None and self.columns is not None else None
+
+    def view_stacked(self) -> None:
+        """Point this consumer's buffers at its rows of the site's stacked ones; nothing if unfused."""
+        stack = self.stacked_gemv
+        if stack is None:
+            return
+        n0, n1 = self.columns
+        self.weight_codes = stack.weight_codes[n0:n1]
+        self.weight_scale = stack.weight_scale[n0:n1]
+        if self.bias is not None:
+            self.bias = stack.bias[n0:n1]
+
+    def _use_kernel(self, x: torch.Tensor) -> bool:
+        use = self.backend != "reference" and (x.is_cuda or self.backend == "kernel") and self.bits == 4
+        if use and not self._op_checked:
+            from . import kernels
+            kernels.require("w4a16_linear")
+            self._op_checked = True
+        return use
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        use_kernel = self._use_kernel(x)
+        stack = self.stacked_gemv
+        if stack is not None:
+            return stack(x, use_kernel, self.columns)
+        if use_kernel:
+            return _weight_only_kernel(self, x)
+        return _weight_only_reference(x, self.weight_codes, self.weight_scale, self.bias, self.bits)
+
+    def extra_repr(self) -> str:
+        return f"{self.name}: in={self.in_features}, out={self.out_features}, W{self.bits}A16, site={self.site}"
+
+
+class SiteWeightOnly(nn.Module):
+    """y = x (s_j qW_j)^T + b (eq. integer's weight-only form) for every weight-only consumer of
+    one site at once: their weight rows, scales and biases stacked (zeros where a consumer has no
+    bias: exact), so the modulation linears that read one conditioning tensor per denoising step
+    (pi0.5's 37 adaRMS ``dense``, GR00T's DiT ``norm1.linear`` and ``proj_out_1``) cost one W4A16
+    launch per step instead of one per consumer. Registered as ``stacked`` on each consumer,
+    which calls it with its input and its ``columns`` and returns their part of the output.
+
+    Kernel path: one launch over all rows. Eagerly its output is cached for the same input tensor
+    (identity and ``_version``), so consumers fed the same tensor (pi0.5's ``cond``) share one
+    launch; another tensor, even of equal values (GR00T recomputes ``silu(temb)`` in every
+    block), is computed again. Inside ``torch.compile`` the cache is off and
+    :mod:`fq.compile_passes` merges the consumers' identical calls (and GR00T's identical
+    ``silu`` calls before them).
+
+    Reference path: the consumer's own rows alone, exactly what the unfused consumer computes. A
+    float GEMM's rounding on the CPU depends on its width and operand alignment (a float64 one of
+    17 columns differs from the same columns of a wider one), and the reference must keep the
+    unfused model's bits; computing all rows for each consumer would also only repeat work where
+    the input tensors differ."""
+
+    def __init__(self, consumers: list[WeightOnlyLinear]):
+        super().__init__()
+        first = consumers[0]
+        for c in consumers:
+            if (c.bits, c.in_features, c.site, c.weight_codes.device) != (
+                    first.bits, first.in_features, first.site, first.weight_codes.device):
+                raise SiteError(f"weight-only consumers '{first.name}' and '{c.name}' cannot share one GEMV: "
+                                f"they need the same site, width, bits and device (site {first.site!r} vs "
+                                f"{c.site!r}, in {first.in_features} vs {c.in_features}, "
+                                f"W{first.bits} vs W{c.bits})")
+        self.site = first.site
+        self.bits = first.bits
+        self.in_features = first.in_features
+        self.columns: dict[str, tuple[int, int]] = {}
+        self.with_bias: dict[tuple[int, int], bool] = {}  # by columns: which consumers have a bias
+        n0 = 0
+        for c in consumers:
+            cols = (n0, n0 + c.out_features)
+            self.columns[c.name] = cols
+            self.with_bias[cols] = c.bias is not None
+            n0 += c.out_features
+        self.out_features = n0
+        dev = first.weight_codes.device
+        self.register_buffer("weight_codes", torch.cat([c.weight_codes for c in consumers]))
+        self.register_buffer("weight_scale", torch.cat([c.weight_scale for c in consumers]))
+        bias = None
+        if any(c.bias is not None for c in consumers):
+            bias = torch.cat([c.bias if c.bias is not None else torch.zeros(c.out_features, device=dev)
+                              for c in consumers])
+        self.register_buffer("bias", bias)
+        self._cache: tuple | None = None
+
+    def _apply(self, fn, recurse=True):
+        self._cache = None  # computed from the buffers before the move or cast
+        return super()._apply(fn, recurse)
+
+    def forward(self, x: torch.Tensor, use_kernel: bool, columns: tuple[int, int]) -> torch.Tensor:
+        """Columns ``columns`` = (n0, n1) of y [..., out_features] for x [..., in_features];
+        ``use_kernel`` is the consumer's choice of path."""
+        if x.shape[-1] != self.in_features:
+            raise SiteError(f"site '{self.site}': input has {x.shape[-1]} channels, expected {self.in_features}")
+        n0, n1 = columns
+        if not use_kernel:
+            return _weight_only_reference(x, self.weight_codes[n0:n1], self.weight_scale[n0:n1],
+                                          self.bias[n0:n1] if self.with_bias[columns] else None, self.bits)
+        compiling = torch.compiler.is_compiling()
+        if not compiling and self._cache is not None and self._cache[0] is x and self._cache[1] == x._version:
+            y = self._cache[2]
+        else:
+            y = _weight_only_kernel(self, x)
+            if not compiling:  # the cache holds x itself: an identity match is never a recycled address
+                self._cache = (x, x._version, y)
+        return y[..., n0:n1]
+
+    def extra_repr(self) -> str:
+        return f"site={self.site}, bits={self.bits}, in={self.in_features}, columns={self.columns}"
+
+
 def fuse_site_gemms(model: nn.Module) -> int:
     """Give every site with two or more :class:`QuantLinear` consumers one :class:`SiteGemm`
-    (deployment: the q/k/v and gate/up GEMMs become one launch each). The consumers' weight
-    buffers become views of the stacked ones (no second copy), and stay views when the model is
-    moved or cast afterwards (:meth:`QuantLinear._apply`). Returns how many sites were fused;
-    calling it again fuses nothing more."""
+    (deployment: the q/k/v and gate/up GEMMs become one launch each), and every weight-only site
+    with two or more :class:`WeightOnlyLinear` consumers one :class:`SiteWeightOnly` (the
+    modulation GEMVs of one denoising step become one launch). The consumers' weight buffers
+    become views of the stacked ones (no second copy), and stay views when the model is moved or
+    cast afterwards (their ``_apply``). A site whose consumers differ in bits (or, weight-only,
+    in width or device) is left unfused. Returns how many sites were fused; calling it again
+    fuses nothing more. Fusion is a deployment step after quantizing or loading: checkpoints
+    hold each consumer's own tensors either way (:mod:`fq.checkpoint`)."""
     groups: dict[int, list[QuantLinear]] = {}
+    weight_only: dict[str, list[WeightOnlyLinear]] = {}
     for m in model.modules():
         if isinstance(m, QuantLinear) and "gemm" not in m.prologue._modules:
             groups.setdefault(id(m.prologue), []).append(m)
+        elif isinstance(m, WeightOnlyLinear) and m.site is not None and m.stacked_gemv is None:
+            weight_only.setdefault(m.site, []).append(m)
     fused = 0
     for consumers in groups.values():
         if len(consumers) < 2 or len({c.bits for c in consumers}) > 1:
@@ -307,41 +486,16 @@ def fuse_site_gemms(model: nn.Module) -> int:
             c.view_stacked()
         consumers[0].prologue.clear_cache()
         fused += 1
+    for consumers in weight_only.values():
+        if len(consumers) < 2 or len({(c.bits, c.in_features, c.weight_codes.device) for c in consumers}) > 1:
+            continue
+        stack = SiteWeightOnly(consumers)
+        for c in consumers:
+            c.stacked = stack
+            c.columns = stack.columns[c.name]
+            c.view_stacked()
+        fused += 1
     return fused
-
-
-class WeightOnlyLinear(nn.Module):
-    """W4A16: float activations, y = x (s_j qW_j)^T + b (GR00T AdaLN modulation)."""
-
-    def __init__(self, name: str, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None,
-                 bits: int = 4, backend: str = "auto", compute_dtype: torch.dtype = torch.float32):
-        super().__init__()
-        qmax(bits, name)
-        self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
-        self.name = name
-        self.bits = bits
-        self.backend = backend
-        self._op_checked = False
-        self.out_features, self.in_features = codes.shape
-        self.register_buffer("weight_codes", pack_int4(codes) if bits == 4 else codes.clone())
-        self.register_buffer("weight_scale", scales.detach().to(torch.float32).clone())
-        self.register_buffer("bias", None if bias is None else bias.detach().to(torch.float32).clone())
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if self.backend != "reference" and (x.is_cuda or self.backend == "kernel") and self.bits == 4:
-            from . import kernels
-            if not self._op_checked:
-                kernels.require("w4a16_linear")
-                self._op_checked = True
-            return kernels.w4a16_linear(x.reshape(-1, self.in_features), self.weight_codes, self.weight_scale,
-                                        self.bias).reshape(*x.shape[:-1], self.out_features).to(x.dtype)
-        codes = unpack_int4(self.weight_codes) if self.bits == 4 else self.weight_codes
-        wd = torch.float64 if x.dtype == torch.float64 else torch.float32
-        w = codes.to(wd) * self.weight_scale.to(wd).unsqueeze(1)
-        y = x.to(wd) @ w.T
-        if self.bias is not None:
-            y = y + self.bias.to(wd)
-        return y.to(x.dtype)
 
 
 class FoldedLinear(nn.Module):
@@ -370,6 +524,8 @@ def set_backend(model: nn.Module, backend: str) -> int:
     for m in model.modules():
         if isinstance(m, (QuantLinear, SiteGemm)):
             m._unpacked = None
+        if isinstance(m, SiteWeightOnly):
+            m._cache = None
         if isinstance(m, (SitePrologue, WeightOnlyLinear)):
             m.backend = backend
             if isinstance(m, SitePrologue):

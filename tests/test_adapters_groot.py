@@ -246,18 +246,28 @@ def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs
 
 
 def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, specs, stats, tmp_path):
-    """Also through the deployment layout: one GEMM per multi-consumer site (fuse_site_gemms)
-    gives the same actions, and a checkpoint saved from it reloads to them."""
+    """Also through the deployment layout: one GEMM per multi-consumer site and one stacked
+    W4A16 GEMV for the AdaLN site (fuse_site_gemms) give the same actions, a checkpoint saved
+    from it reloads to them, and fusing the reloaded model keeps them."""
     model, sites = _quantize(policy, specs, stats, "fq_w4a4")
     unfused = _outputs(adapter, policy, model)
-    assert fuse_site_gemms(model) == sum(sum(isinstance(m, QuantLinear) for m in qs.modules.values()) > 1
-                                         for qs in sites)  # (a weight-only AdaLN site stays as it is)
+
+    def multi(kind):
+        return sum(sum(isinstance(m, kind) for m in qs.modules.values()) > 1 for qs in sites)
+    n_fused = multi(QuantLinear) + multi(WeightOnlyLinear)
+    assert multi(WeightOnlyLinear) == 1 and fuse_site_gemms(model) == n_fused
+    ada = [m for m in model.modules() if isinstance(m, WeightOnlyLinear)]
+    stack = ada[0].stacked
+    assert all(m.stacked is stack for m in ada) and stack.out_features == sum(m.out_features for m in ada)
+    assert all(m.weight_codes.data_ptr() == stack.weight_codes[m.columns[0]:].data_ptr() for m in ada)
     assert torch.equal(_outputs(adapter, policy, model), unfused)
     preset = load_preset("fq_w4a4")
     save_quantized(tmp_path, model, sites, preset=preset, source_id=policy.source_id, source_revision=None,
                    source_fingerprint=model_fingerprint(policy.model))
     fresh = adapter.load("tiny")
     load_quantized(tmp_path, fresh.model, preset=preset, backend="reference")
+    assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
+    assert fuse_site_gemms(fresh.model) == n_fused  # the loader keeps each weight-only consumer's site
     assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
 
 

@@ -147,7 +147,7 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
     arms = res["arms"]
     assert "error" not in arms["eager_bf16"], arms["eager_bf16"]
     assert "error" not in arms["fq_w4a4"], arms["fq_w4a4"]
-    _, model = _tiny(policy)
+    adapter, model = _tiny(policy)
     expected = _expected_calls(policy, _steps(model))
     for a in ("eager_bf16", "fq_w4a4"):
         r = arms[a]
@@ -164,6 +164,13 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
     assert gate["worst_rel_l2"] == 0.0 and gate["code_agreement"] == 1.0 and gate["actions_rel_l2"] == 0.0
     assert gate["consumers"] > 0 and gate["calls"] >= gate["consumers"]
     assert arms["fq_w4a4"]["storage"]["ratio_to_bf16"] < 0.35
+    # the AdaLN/adaRMS site is one stacked W4A16 GEMV per denoising step, over all its consumers
+    from fq.adapters.base import LoadedPolicy
+    (spec,) = [s for s in adapter.sites(LoadedPolicy(model, "tiny", None, None)) if s.role == "adaln"]
+    rows = sum(model.get_submodule(c).out_features for c in spec.consumers)
+    w4a16 = [r for r in arms["fq_w4a4"]["gemm_shapes"] if r["op"] == "w4a16"]
+    assert arms["fq_w4a4"]["fused_weight_only_sites"] == 1
+    assert w4a16 == [{"op": "w4a16", "M": 1, "K": spec.channels, "N": rows, "launches": _steps(model)}], w4a16
     saved = json.loads(open(res["written"]).read())
     assert saved["policy"] == policy and saved["commit"] is not None
     assert saved["arms"]["eager_bf16"]["components"] == arms["eager_bf16"]["components"]
@@ -265,8 +272,9 @@ def test_policy_bench_whole_compile_scope(policy):
 
 
 def test_quantized_gemm_shapes_counts_one_launch_per_fused_site(rng):
-    """A fused gate/up site is one launch of its stacked width per input; an unfused consumer and a
-    weight-only linear are one launch each; the rows are counted per shape over the run."""
+    """A fused gate/up site is one launch of its stacked width per input, a fused weight-only site
+    one per input value; an unfused consumer and an unfused weight-only linear are one launch
+    each; the rows are counted per shape over the run."""
     from fq.bench.policy import quantized_gemm_shapes
     from fq.qlinear import QuantLinear, SitePrologue, WeightOnlyLinear, fuse_site_gemms
     from fq.transforms import BlockHadamard, Transform
@@ -279,16 +287,27 @@ def test_quantized_gemm_shapes_counts_one_launch_per_fused_site(rng):
     down = QuantLinear("d", codes(128, 48), torch.rand(128, generator=rng) + 0.1, None, 8,
                        SitePrologue("L0.down", Transform.identity(), 8))
     ada = WeightOnlyLinear("ada", codes(96, 32), torch.rand(96, generator=rng) + 0.1, None)
-    model = torch.nn.ModuleList([gate, up, down, ada])
-    fuse_site_gemms(model)
+    # a weight-only modulation site of three consumers: pi0.5 feeds them one tensor per step,
+    # GR00T a fresh silu(temb) per block (equal values: one call once compiled)
+    mod = [WeightOnlyLinear(f"m{i}", codes(64, 48), torch.rand(64, generator=rng) + 0.1, None, site="adaln")
+           for i in range(3)]
+    model = torch.nn.ModuleList([gate, up, down, ada, *mod])
+    assert fuse_site_gemms(model) == 2
 
     def run():
         for tokens in (5, 5, 3):
             x = torch.randn(tokens, 128, generator=rng)
             down(gate(x) * up(x))
         ada(torch.randn(1, 32, generator=rng))
+        for _ in range(2):  # two steps, one input each
+            cond = torch.randn(1, 48, generator=rng)
+            [m(cond) for m in mod]
+        for _ in range(3):
+            temb = torch.randn(1, 48, generator=rng)
+            [m(torch.nn.functional.silu(temb)) for m in mod]
     got = quantized_gemm_shapes(model, run)
-    assert got == [{"op": "w4a4", "M": 5, "K": 128, "N": 96, "launches": 2},
+    assert got == [{"op": "w4a16", "M": 1, "K": 48, "N": 192, "launches": 5},
+                   {"op": "w4a4", "M": 5, "K": 128, "N": 96, "launches": 2},
                    {"op": "w8a8", "M": 5, "K": 48, "N": 128, "launches": 2},
                    {"op": "w4a16", "M": 1, "K": 32, "N": 96, "launches": 1},
                    {"op": "w4a4", "M": 3, "K": 128, "N": 96, "launches": 1},

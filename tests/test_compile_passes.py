@@ -126,3 +126,55 @@ def test_compiled_site_runs_its_stacked_gemm_once(rng):
     assert (CALLS["n"], GEMMS["n"]) == (1, 1)
     for a, b in zip(got, _three_consumers_one_gemm(x, w, cols)):
         torch.testing.assert_close(a, b)
+
+
+W4A16 = {"n": 0}
+
+
+@torch.library.custom_op("fqtest::w4a16", mutates_args=())
+def _w4a16(x: torch.Tensor, w_packed: torch.Tensor, w_scale: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    from fq.qlinear import _weight_only_reference
+    W4A16["n"] += 1
+    return _weight_only_reference(x, w_packed, w_scale, bias, 4)
+
+
+@_w4a16.register_fake
+def _(x, w_packed, w_scale, bias):
+    return x.new_empty((x.shape[0], w_packed.shape[0]))
+
+
+def test_compiled_weight_only_site_runs_its_stacked_gemv_once(rng, monkeypatch):
+    """fq.qlinear.SiteWeightOnly through torch.compile, with a CPU stand-in for the W4A16 op:
+    the consumers' identical calls are merged into one launch per call, both when they read one
+    tensor (pi0.5's adaRMS cond) and when each recomputes it from a shared one (GR00T's silu(temb)
+    per block)."""
+    from fq import kernels
+    from fq.qlinear import WeightOnlyLinear, fuse_site_gemms
+
+    def w4a16_linear(x, w_packed, w_scale, bias=None):  # the signature of fq.kernels.w4a16_linear
+        return _w4a16(x.reshape(-1, x.shape[-1]), w_packed, w_scale, bias).reshape(*x.shape[:-1], -1)
+    monkeypatch.setattr(kernels, "require", lambda *a, **k: None)
+    monkeypatch.setattr(kernels, "w4a16_linear", w4a16_linear)
+    mods = [WeightOnlyLinear(f"blk{i}.linear", torch.randint(-7, 8, (n, 16), generator=rng, dtype=torch.int8),
+                             torch.rand(n, generator=rng) + 0.1, torch.randn(n, generator=rng), 4, "kernel",
+                             site="dit.adaln") for i, n in enumerate((12, 12, 8))]
+    assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
+
+    def shared(cond):
+        return [m(cond) for m in mods]
+
+    def per_block(temb):  # GR00T's silu; relu is exact everywhere, so eager and compiled agree bit for bit
+        return [m(torch.relu(temb)) for m in mods]
+    x = torch.randn(1, 16, generator=rng)
+    for fn, eager_calls in ((shared, 1), (per_block, 3)):
+        W4A16["n"] = 0
+        eager = fn(x)
+        assert W4A16["n"] == eager_calls  # eagerly only the same tensor is shared
+        torch._dynamo.reset()
+        f = torch.compile(fn, backend="inductor")
+        f(x)
+        W4A16["n"] = 0
+        got = f(x)
+        assert W4A16["n"] == 1, fn.__name__
+        for a, b in zip(got, eager):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)

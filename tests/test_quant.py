@@ -264,3 +264,136 @@ def test_fused_consumers_stay_views_when_the_model_is_cast(rng):
         m.columns = None
     for m, y in zip(model, fused):
         assert torch.equal(m(x), y)
+
+
+# ---- the stacked weight-only GEMV of a modulation site (SiteWeightOnly) ------------------------
+
+def _weight_only_site(rng, bits=4, widths=(17, 48, 17), k=32, site="dit.adaln", backend="auto"):
+    """A weight-only site of odd widths, the middle consumer without bias, as the AdaLN sites."""
+    from fq.qlinear import WeightOnlyLinear
+    q = 2 ** (bits - 1) - 1
+    return [WeightOnlyLinear(f"blk{i}.linear", torch.randint(-q, q + 1, (n, k), generator=rng, dtype=torch.int8),
+                             torch.rand(n, generator=rng) * 1e-2 + 1e-3,
+                             None if i == 1 else torch.randn(n, generator=rng), bits, backend, site=site)
+            for i, n in enumerate(widths)]
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_site_weight_only_gives_each_consumer_the_same_bits(rng, bits, dtype):
+    """The reference path of fused consumers reads their rows of the stacked buffers: the same
+    bits as unfused, with the buffers views of the stacked ones."""
+    from fq.qlinear import SiteWeightOnly, WeightOnlyLinear, fuse_site_gemms
+    mods = _weight_only_site(rng, bits)
+    alone = WeightOnlyLinear("proj", torch.randint(-7, 8, (8, 32), generator=rng, dtype=torch.int8),
+                             torch.rand(8, generator=rng) + 0.1, None)  # no site: never stacked
+    model = torch.nn.ModuleList(mods + [alone])
+    xs = [torch.randn(1, 32, generator=rng, dtype=dtype), torch.randn(2, 5, 32, generator=rng, dtype=dtype)]
+    before = [[m(x) for m in mods] for x in xs]
+    assert fuse_site_gemms(model) == 1 and fuse_site_gemms(model) == 0
+    stack = mods[0].stacked
+    assert isinstance(stack, SiteWeightOnly) and all(m.stacked is stack for m in mods) and alone.stacked_gemv is None
+    assert stack.columns == {"blk0.linear": (0, 17), "blk1.linear": (17, 65), "blk2.linear": (65, 82)}
+    assert [m.columns for m in mods] == [(0, 17), (17, 65), (65, 82)]
+    assert stack.weight_codes.shape == (82, 16 if bits == 4 else 32)
+    for m in mods:  # the consumers' buffers are views of the stacked ones, not second copies
+        n0, n1 = m.columns
+        assert m.weight_codes.data_ptr() == stack.weight_codes[n0:n1].data_ptr()
+        assert m.weight_scale.data_ptr() == stack.weight_scale[n0:n1].data_ptr()
+    assert mods[1].bias is None and torch.equal(stack.bias[17:65], torch.zeros(48))
+    assert mods[2].bias.data_ptr() == stack.bias[65:].data_ptr()
+    for x, b in zip(xs, before):
+        for m, ref in zip(mods, b):
+            y = m(x)
+            assert y.dtype == dtype and y.shape == ref.shape and torch.equal(y, ref)
+
+
+def test_weight_only_site_of_mixed_widths_is_not_fused(rng):
+    from fq.qlinear import SiteWeightOnly, fuse_site_gemms
+    a = _weight_only_site(rng, widths=(17,), k=32)[0]
+    b = _weight_only_site(rng, widths=(9, 12), k=64)[1]
+    model = torch.nn.ModuleList([a, b])
+    assert fuse_site_gemms(model) == 0 and a.stacked_gemv is None and b.stacked_gemv is None
+    with pytest.raises(SiteError, match="'blk0.linear' and 'blk1.linear' cannot share one GEMV.*in 32 vs 64"):
+        SiteWeightOnly([a, b])
+    other = _weight_only_site(rng, site="other.adaln")
+    with pytest.raises(SiteError, match="cannot share one GEMV.*site 'dit.adaln' vs 'other.adaln'"):
+        SiteWeightOnly([a, other[0]])
+
+
+def _fake_w4a16(calls):
+    """A stand-in for fq.kernels.w4a16_linear on the CPU (the reference math), counting launches."""
+    from fq.qlinear import _weight_only_reference
+
+    def w4a16_linear(x, w_packed, w_scale, bias=None):
+        calls.append(w_packed.shape[0])
+        return _weight_only_reference(x, w_packed, w_scale, bias, 4)
+    return w4a16_linear
+
+
+@pytest.fixture
+def fake_kernel(monkeypatch):
+    """The W4A16 kernel path on the CPU: its launches, by rows, are appended to the fixture's list."""
+    from fq import kernels
+    calls = []
+    monkeypatch.setattr(kernels, "require", lambda *a, **k: None)
+    monkeypatch.setattr(kernels, "w4a16_linear", _fake_w4a16(calls))
+    return calls
+
+
+def test_site_weight_only_is_one_kernel_launch_per_input_tensor(rng, fake_kernel):
+    """The kernel path: one launch over the stacked rows for the consumers fed one tensor (pi0.5's
+    cond), cached on the tensor and its version; a fresh tensor of equal values (GR00T's
+    per-block silu(temb)) and an in-place update are computed again."""
+    import copy
+
+    from fq.qlinear import fuse_site_gemms
+    model = torch.nn.ModuleList(_weight_only_site(rng, backend="kernel"))
+    unfused = copy.deepcopy(model)
+    x = torch.randn(1, 32, generator=rng)
+    ref = [m(x) for m in unfused]
+    assert fake_kernel == [17, 48, 17]
+    fuse_site_gemms(model)
+    stack = model[0].stacked
+    fake_kernel.clear()
+    fused = [m(x) for m in model]
+    assert fake_kernel == [82] and stack._cache[0] is x and stack._cache[2].shape == (1, 82)
+    assert fused[2].data_ptr() == stack._cache[2][..., 65:].data_ptr()  # a view of the one output
+    for a, b in zip(fused, ref):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)  # the stand-in's own width-dependent rounding
+    fake_kernel.clear()
+    outs = [m(x.clone()) for m in model]  # a new tensor per consumer
+    assert fake_kernel == [82, 82, 82] and all(torch.equal(a, b) for a, b in zip(outs, fused))
+    fake_kernel.clear()
+    y0 = model[0](x)
+    x.mul_(2.0)  # the same tensor, a new version: the cached output is not its values
+    y1, y0_again = model[1](x), model[0](x)
+    assert fake_kernel == [82, 82]  # y0_again: from the launch for y1 (the same tensor and version)
+    for y, m in ((y1, unfused[1]), (y0_again, unfused[0])):
+        torch.testing.assert_close(y, m(x), rtol=1e-6, atol=1e-6)
+    assert not torch.equal(y0_again, y0)
+
+
+def test_fused_weight_only_consumers_stay_views_when_the_model_is_cast(rng, fake_kernel):
+    from fq.qlinear import fuse_site_gemms
+    mods = _weight_only_site(rng, backend="kernel")
+    model = torch.nn.ModuleList(mods)
+    fuse_site_gemms(model)
+    x = torch.randn(4, 32, generator=rng)
+    mods[0](x)
+    stack = mods[0].stacked
+    assert stack._cache is not None
+    model.double()  # the cached output goes with the buffers it came from
+    assert stack._cache is None and stack.weight_scale.dtype == torch.float64
+    for m in mods:
+        n0, n1 = m.columns
+        assert m.weight_scale.dtype == torch.float64
+        assert m.weight_scale.data_ptr() == stack.weight_scale[n0:n1].data_ptr()
+        assert m.weight_codes.data_ptr() == stack.weight_codes[n0:n1].data_ptr()
+        assert m.bias is None or m.bias.data_ptr() == stack.bias[n0:n1].data_ptr()
+    x = x.double()
+    fused = [m(x) for m in mods]
+    for m in mods:
+        m.backend, m.columns = "reference", None  # the same consumers unfused, on their own buffers
+    for m, y in zip(mods, fused):
+        torch.testing.assert_close(m(x), y, rtol=1e-12, atol=1e-12)

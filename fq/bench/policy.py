@@ -250,14 +250,24 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
     rows, most launches first. A fused site (:func:`fq.qlinear.fuse_site_gemms`) counts one launch
     of its stacked width per input, however many consumers read it. Recorded per fq arm so the
     profile's kernel times can be laid against the GEMM benchmark's shapes (kernel names alone do
-    not say which projection ran)."""
+    not say which projection ran).
+
+    A fused weight-only site (:class:`fq.qlinear.SiteWeightOnly`) counts one launch per distinct
+    input *value*: GR00T recomputes ``silu(temb)`` in every DiT block, so eagerly each consumer
+    gets a fresh tensor and runs the whole stacked GEMV, while the compiled graphs the profile
+    times merge those identical calls into one (:mod:`fq.compile_passes`). pi0.5 hands all its
+    adaRMS ``dense`` the same ``cond`` tensor: one launch per step either way."""
     from ..qlinear import QuantLinear, WeightOnlyLinear
     counts: dict[tuple, int] = {}
     seen: set = set()
     held = []  # inputs stay alive during the run, so an id is never reused for another tensor
+    seen_values: dict[int, list[torch.Tensor]] = {}  # per stacked weight-only site: copies of its inputs
 
     def tokens(x):
         return x.numel() // x.shape[-1]
+
+    def count(k):
+        counts[k] = counts.get(k, 0) + 1
 
     def on_quant(mod, args):
         x = args[0]
@@ -272,12 +282,19 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
         else:
             n = mod.out_features
         op = f"w{mod.bits}a{mod.prologue.bits}"
-        k = (op, tokens(x), mod.in_features, n)
-        counts[k] = counts.get(k, 0) + 1
+        count((op, tokens(x), mod.in_features, n))
 
     def on_weight_only(mod, args):
-        k = (f"w{mod.bits}a16", tokens(args[0]), mod.in_features, mod.out_features)
-        counts[k] = counts.get(k, 0) + 1
+        x = args[0]
+        stack = mod.stacked_gemv
+        n = mod.out_features
+        if stack is not None:
+            inputs = seen_values.setdefault(id(stack), [])
+            if any(h.shape == x.shape and h.dtype == x.dtype and torch.equal(h, x) for h in inputs):
+                return
+            inputs.append(x.detach().clone())
+            n = stack.out_features
+        count((f"w{mod.bits}a16", tokens(x), mod.in_features, n))
 
     hooks = [m.register_forward_pre_hook(on_quant) for m in model.modules() if isinstance(m, QuantLinear)]
     hooks += [m.register_forward_pre_hook(on_weight_only) for m in model.modules() if isinstance(m, WeightOnlyLinear)]
@@ -335,7 +352,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     no eager code between them, longer compiles)."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
-    from ..qlinear import fuse_site_gemms, kernel_reference_agreement, set_backend
+    from ..qlinear import SiteWeightOnly, fuse_site_gemms, kernel_reference_agreement, set_backend
     from ..recipe import quantize
 
     proto = _protocol()
@@ -383,8 +400,10 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["build_s"] = rec["load_s"] + rec["quantize_s"]
                 rec["storage"] = res.storage()
                 rec["sites"] = len(res.sites)
-                # deployment layout: one GEMM per site for its consumers (q/k/v, gate/up)
+                # deployment layout: one GEMM per site for its consumers (q/k/v, gate/up), and one
+                # W4A16 GEMV per weight-only site (the AdaLN/adaRMS modulation linears of a step)
                 rec["fused_site_gemms"] = fuse_site_gemms(model)
+                rec["fused_weight_only_sites"] = sum(isinstance(m, SiteWeightOnly) for m in model.modules())
                 # correctness gate: at every quantized linear of one observation-to-action call,
                 # the kernel path against the reference path of the same quantized policy on the
                 # same input; the end-to-end difference of the actions is recorded beside it

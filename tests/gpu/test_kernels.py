@@ -431,3 +431,42 @@ def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bi
     fq_names = [n for n in names if "fqk" in n or "prologue" in n]
     assert sum("prologue" in n for n in names) == 1, fq_names
     assert sum("prologue" not in n for n in fq_names) == 1, fq_names
+
+
+def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(rng):
+    """fuse_site_gemms on a weight-only (AdaLN) site: one stacked W4A16 GEMV gives each consumer
+    the same bits as its own launch (at M <= 8 and K < 4096 the automatic choice has no split-K
+    whatever N, so the stacked width changes no sum), eagerly and under torch.compile (CUDA
+    graphs), where the site is one launch per call even when every consumer recomputes its
+    input from a shared one, as GR00T's blocks do with silu(temb)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from fq.qlinear import WeightOnlyLinear, fuse_site_gemms
+    d = 1536
+    mods = [WeightOnlyLinear(f"blk{i}.norm1.linear", torch.randint(-7, 8, (n, d), generator=rng, dtype=torch.int8),
+                             torch.rand(n, generator=rng) * 1e-2 + 1e-3,
+                             None if i == 1 else torch.randn(n, generator=rng), 4, "auto", torch.bfloat16,
+                             site="dit.adaln").to(DEV) for i, n in enumerate((3072, 3072, 3072))]
+
+    def f(temb):  # relu, not GR00T's silu: exact in eager and in Inductor's kernels alike
+        return [m(torch.relu(temb)) for m in mods]
+    temb = torch.randn(1, d, generator=rng).to(DEV, torch.bfloat16)
+    separate = f(temb)
+    assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
+    for a, b in zip(f(temb), separate):
+        assert torch.equal(a, b)
+    torch._dynamo.reset()
+    g = torch.compile(f, mode="reduce-overhead")
+    for _ in range(3):
+        torch.compiler.cudagraph_mark_step_begin()
+        got = g(temb)
+    for a, b in zip(got, separate):
+        assert torch.equal(a, b)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        torch.compiler.cudagraph_mark_step_begin()
+        g(temb)
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
+    fq_names = [n for n in names if "fqk" in n or "w4a16" in n.lower()]
+    assert len(fq_names) == 1, fq_names
