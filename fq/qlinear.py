@@ -379,6 +379,15 @@ class WeightOnlyLinear(nn.Module):
         return f"{self.name}: in={self.in_features}, out={self.out_features}, W{self.bits}A16, site={self.site}"
 
 
+class _Rows:
+    """Rows [n0, n1) of a :class:`SiteWeightOnly`'s buffers, shaped like a consumer (views)."""
+
+    def __init__(self, stack: "SiteWeightOnly", n0: int, n1: int):
+        self.in_features, self.out_features = stack.in_features, n1 - n0
+        self.weight_codes, self.weight_scale = stack.weight_codes[n0:n1], stack.weight_scale[n0:n1]
+        self.bias = stack.bias[n0:n1] if stack.with_bias[(n0, n1)] else None
+
+
 class SiteWeightOnly(nn.Module):
     """y = x (s_j qW_j)^T + b (eq. integer's weight-only form) for every weight-only consumer of
     one site at once: their weight rows, scales and biases stacked (zeros where a consumer has no
@@ -387,12 +396,13 @@ class SiteWeightOnly(nn.Module):
     launch per step instead of one per consumer. Registered as ``stacked`` on each consumer,
     which calls it with its input and its ``columns`` and returns their part of the output.
 
-    Kernel path: one launch over all rows. Eagerly its output is cached for the same input tensor
-    (identity and ``_version``), so consumers fed the same tensor (pi0.5's ``cond``) share one
-    launch; another tensor, even of equal values (GR00T recomputes ``silu(temb)`` in every
-    block), is computed again. Inside ``torch.compile`` the cache is off and
-    :mod:`fq.compile_passes` merges the consumers' identical calls (and GR00T's identical
-    ``silu`` calls before them).
+    Kernel path, inside ``torch.compile`` (the deployment path): one launch over all rows per
+    consumer call, and :mod:`fq.compile_passes` merges the consumers' identical calls (and
+    GR00T's identical ``silu`` calls before them) into one. Eagerly: the first consumer to read
+    a tensor computes its own rows; a second reader of the same tensor (identity and
+    ``_version``: pi0.5's ``cond``) computes all rows once and the rest read them from the cache;
+    a tensor with one reader (GR00T recomputes ``silu(temb)`` in every block) costs what the
+    unfused consumer costs.
 
     Reference path: the consumer's own rows alone, exactly what the unfused consumer computes. A
     float GEMM's rounding on the CPU depends on its width and operand alignment (a float64 one of
@@ -445,14 +455,19 @@ class SiteWeightOnly(nn.Module):
         if not use_kernel:
             return _weight_only_reference(x, self.weight_codes[n0:n1], self.weight_scale[n0:n1],
                                           self.bias[n0:n1] if self.with_bias[columns] else None, self.bits)
-        compiling = torch.compiler.is_compiling()
-        if not compiling and self._cache is not None and self._cache[0] is x and self._cache[1] == x._version:
-            y = self._cache[2]
-        else:
+        if torch.compiler.is_compiling():  # the merge pass makes the consumers' calls one
+            return _weight_only_kernel(self, x)[..., n0:n1]
+        if self._cache is not None and self._cache[0] is x and self._cache[1] == x._version:
+            if self._cache[2] is not None:
+                return self._cache[2][..., n0:n1]
+            # a second consumer reads the same tensor: all rows at once, for it and the rest
             y = _weight_only_kernel(self, x)
-            if not compiling:  # the cache holds x itself: an identity match is never a recycled address
-                self._cache = (x, x._version, y)
-        return y[..., n0:n1]
+            self._cache = (x, x._version, y)  # holds x itself: an identity match is never a recycled address
+            return y[..., n0:n1]
+        # first reader of this tensor: its own rows only (GR00T recomputes silu(temb) in every
+        # block, so eagerly each tensor has one reader and the stack would repeat the work)
+        self._cache = (x, x._version, None)
+        return _weight_only_kernel(_Rows(self, n0, n1), x)
 
     def extra_repr(self) -> str:
         return f"site={self.site}, bits={self.bits}, in={self.in_features}, columns={self.columns}"

@@ -166,10 +166,11 @@ def test_compiled_weight_only_site_runs_its_stacked_gemv_once(rng, monkeypatch):
     def per_block(temb):  # GR00T's silu; relu is exact everywhere, so eager and compiled agree bit for bit
         return [m(torch.relu(temb)) for m in mods]
     x = torch.randn(1, 16, generator=rng)
-    for fn, eager_calls in ((shared, 1), (per_block, 3)):
+    for fn, eager_calls in ((shared, 2), (per_block, 3)):
         W4A16["n"] = 0
         eager = fn(x)
-        assert W4A16["n"] == eager_calls  # eagerly only the same tensor is shared
+        # eagerly: the first reader of a tensor its own rows, a second one all rows for the rest
+        assert W4A16["n"] == eager_calls
         torch._dynamo.reset()
         f = torch.compile(fn, backend="inductor")
         f(x)

@@ -341,10 +341,11 @@ def fake_kernel(monkeypatch):
     return calls
 
 
-def test_site_weight_only_is_one_kernel_launch_per_input_tensor(rng, fake_kernel):
-    """The kernel path: one launch over the stacked rows for the consumers fed one tensor (pi0.5's
-    cond), cached on the tensor and its version; a fresh tensor of equal values (GR00T's
-    per-block silu(temb)) and an in-place update are computed again."""
+def test_site_weight_only_eager_launches_follow_the_readers_of_a_tensor(rng, fake_kernel):
+    """The eager kernel path: the first reader of a tensor launches its own rows; a second reader
+    of the same tensor and version (pi0.5's cond) launches all stacked rows once, and later
+    readers take theirs from it; a fresh tensor per consumer (GR00T's per-block silu(temb)) costs
+    one own-rows launch each, as unfused; an in-place update is computed again."""
     import copy
 
     from fq.qlinear import fuse_site_gemms
@@ -357,18 +358,20 @@ def test_site_weight_only_is_one_kernel_launch_per_input_tensor(rng, fake_kernel
     stack = model[0].stacked
     fake_kernel.clear()
     fused = [m(x) for m in model]
-    assert fake_kernel == [82] and stack._cache[0] is x and stack._cache[2].shape == (1, 82)
+    assert fake_kernel == [17, 82] and stack._cache[0] is x and stack._cache[2].shape == (1, 82)
     assert fused[2].data_ptr() == stack._cache[2][..., 65:].data_ptr()  # a view of the one output
+    assert torch.equal(fused[0], ref[0])  # own rows: the unfused launch itself
     for a, b in zip(fused, ref):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)  # the stand-in's own width-dependent rounding
     fake_kernel.clear()
     outs = [m(x.clone()) for m in model]  # a new tensor per consumer
-    assert fake_kernel == [82, 82, 82] and all(torch.equal(a, b) for a, b in zip(outs, fused))
+    assert fake_kernel == [17, 48, 17] and all(torch.equal(a, b) for a, b in zip(outs, ref))
     fake_kernel.clear()
     y0 = model[0](x)
     x.mul_(2.0)  # the same tensor, a new version: the cached output is not its values
     y1, y0_again = model[1](x), model[0](x)
-    assert fake_kernel == [82, 82]  # y0_again: from the launch for y1 (the same tensor and version)
+    assert fake_kernel == [17, 48, 82]  # y0: own rows (x was last read in the loop above as clones);
+    # y1: the first reader of x's new version; y0_again: a second reader, all rows
     for y, m in ((y1, unfused[1]), (y0_again, unfused[0])):
         torch.testing.assert_close(y, m(x), rtol=1e-6, atol=1e-6)
     assert not torch.equal(y0_again, y0)

@@ -490,8 +490,12 @@ def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(
         return [m(torch.relu(temb)) for m in mods]
     temb = torch.randn(1, d, generator=rng).to(DEV, torch.bfloat16)
     separate = f(temb)
+    x = torch.relu(temb)
+    shared_separate = [m(x) for m in mods]
     assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
-    for a, b in zip(f(temb), separate):
+    for a, b in zip(f(temb), separate):  # eager, a fresh tensor per consumer: each its own rows
+        assert torch.equal(a, b)
+    for a, b in zip([m(x) for m in mods], shared_separate):  # eager, one tensor: the stacked launch
         assert torch.equal(a, b)
     torch._dynamo.reset()
     g = torch.compile(f, mode="reduce-overhead")
