@@ -138,7 +138,33 @@ class SitePrologue(nn.Module):
             gemm._cache = None
 
 
-class QuantLinear(nn.Module):
+class _StackedRows:
+    """A consumer whose weight buffers may be views of rows ``columns`` = [n0, n1) of its site's
+    stacked module (``_stack``: a :class:`SiteGemm` or :class:`SiteWeightOnly`, built by
+    :func:`fuse_site_gemms`). Moving or casting a model applies fn to each buffer on its own and
+    would copy the views apart (the weights twice in memory), so after the children (hence the
+    stacked module) the views are taken again."""
+
+    _stack = None  # a property of the class that mixes this in: the stacked module, or None
+
+    def _apply(self, fn, recurse=True):
+        super()._apply(fn, recurse)
+        self.view_stacked()
+        return self
+
+    def view_stacked(self) -> None:
+        """Point this consumer's weight buffers at its rows of the stacked ones; nothing unfused."""
+        stack = self._stack
+        if stack is None:
+            return
+        n0, n1 = self.columns
+        self.weight_codes = stack.weight_codes[n0:n1]
+        self.weight_scale = stack.weight_scale[n0:n1]
+        if self.bias is not None:
+            self.bias = stack.bias[n0:n1]
+
+
+class QuantLinear(_StackedRows, nn.Module):
     """y = s_j delta_t sum_c qW_jc qA_ct + b_j (eq. integer) reading a shared :class:`SitePrologue`."""
 
     def __init__(self, name: str, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None,
@@ -167,31 +193,16 @@ class QuantLinear(nn.Module):
         # original compute dtype; the placeholder holds no data and is not saved.
         self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
 
-    def _apply(self, fn, recurse=True):
-        # A fused consumer's buffers are views of its site's stacked ones; moving or casting the
-        # model applies fn to each buffer on its own and would copy them apart (the weights twice
-        # in memory). The children (the prologue, hence the stacked GEMM) are applied first.
-        super()._apply(fn, recurse)
-        self.view_stacked()
-        return self
-
     @property
     def stacked_gemm(self) -> "SiteGemm | None":
         """The site's stacked GEMM this consumer reads its columns from, or None (unfused)."""
         gemm = self.prologue._modules.get("gemm")
         return gemm if gemm is not None and self.columns is not None else None
 
+    _stack = stacked_gemm
+
     def view_stacked(self) -> None:
-        """Point this consumer's weight buffers at its columns of the site's stacked GEMM
-        (:func:`fuse_site_gemms`); nothing for an unfused consumer."""
-        gemm = self.stacked_gemm
-        if gemm is None:
-            return
-        n0, n1 = self.columns
-        self.weight_codes = gemm.weight_codes[n0:n1]
-        self.weight_scale = gemm.weight_scale[n0:n1]
-        if self.bias is not None:
-            self.bias = gemm.bias[n0:n1]
+        super().view_stacked()
         self._unpacked = None
 
     def codes(self, cache: bool = True) -> torch.Tensor:
@@ -307,7 +318,7 @@ def _weight_only_kernel(owner: nn.Module, x: torch.Tensor) -> torch.Tensor:
                                 owner.bias).reshape(*x.shape[:-1], owner.out_features).to(x.dtype)
 
 
-class WeightOnlyLinear(nn.Module):
+class WeightOnlyLinear(_StackedRows, nn.Module):
     """W4A16: float activations, y = x (s_j qW_j)^T + b (GR00T and pi0.5 AdaLN/adaRMS modulation).
 
     ``site``: the name of the site this consumer belongs to (its consumers all read one input
@@ -335,28 +346,13 @@ class WeightOnlyLinear(nn.Module):
         self.columns: tuple[int, int] | None = None
         self.stacked: SiteWeightOnly | None = None
 
-    def _apply(self, fn, recurse=True):
-        # as QuantLinear._apply: the stacked module (a child) first, then these buffers re-viewed
-        super()._apply(fn, recurse)
-        self.view_stacked()
-        return self
-
     @property
     def stacked_gemv(self) -> "SiteWeightOnly | None":
         """The site's stacked weight-only module this consumer reads its columns from, or None."""
         stack = self._modules.get("stacked")
         return stack if stack is not None and self.columns is not None else None
 
-    def view_stacked(self) -> None:
-        """Point this consumer's buffers at its rows of the site's stacked ones; nothing if unfused."""
-        stack = self.stacked_gemv
-        if stack is None:
-            return
-        n0, n1 = self.columns
-        self.weight_codes = stack.weight_codes[n0:n1]
-        self.weight_scale = stack.weight_scale[n0:n1]
-        if self.bias is not None:
-            self.bias = stack.bias[n0:n1]
+    _stack = stacked_gemv
 
     def _use_kernel(self, x: torch.Tensor) -> bool:
         use = self.backend != "reference" and (x.is_cuda or self.backend == "kernel") and self.bits == 4

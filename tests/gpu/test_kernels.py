@@ -356,6 +356,21 @@ def test_compute_sanitizer_memcheck():
     assert "sanitize_kernels: ok" in proc.stdout, tail
 
 
+def _compiled_and_profiled(f, x):
+    """f compiled with CUDA graphs (reduce-overhead), run three times; then the outputs of one more
+    call and the names of the CUDA kernels it ran."""
+    torch._dynamo.reset()
+    g = torch.compile(f, mode="reduce-overhead")
+    for _ in range(3):
+        torch.compiler.cudagraph_mark_step_begin()
+        g(x)
+
+    def once():
+        torch.compiler.cudagraph_mark_step_begin()
+        return g(x)
+    return _kernel_names(once)
+
+
 def _kernel_names(fn):
     from torch.profiler import ProfilerActivity, profile
     torch.cuda.synchronize()
@@ -397,8 +412,6 @@ def test_dispatch_table_is_taken_and_changes_no_bit(rng, bits, tmp_path):
 def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
     """q/k/v behind one SitePrologue, under torch.compile (CUDA graphs): one prologue kernel per
     call (fq.compile_passes merges the consumers' identical prologue calls), same outputs."""
-    from torch.profiler import ProfilerActivity, profile
-
     from fq.qlinear import QuantLinear, SitePrologue
     from fq.transforms import BlockHadamard, Transform
     d = 1024
@@ -414,17 +427,9 @@ def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
         return [m(x) for m in mods]
     x = _rand_x(rng, 50, d, torch.bfloat16).to(DEV)
     eager = f(x)
-    torch._dynamo.reset()
-    g = torch.compile(f, mode="reduce-overhead")
-    for _ in range(3):
-        got = g(x)
+    got, names = _compiled_and_profiled(f, x)
     for a, b in zip(got, eager):
         assert torch.equal(a, b)
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
-        g(x)
-        torch.cuda.synchronize()
-    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
     assert sum("prologue" in n for n in names) == 1, [n for n in names if "fq" in n]
 
 
@@ -433,8 +438,6 @@ def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bi
     """fuse_site_gemms: one GEMM for a q/k/v site gives each consumer the same bits as its own
     GEMM, eagerly and under torch.compile (CUDA graphs), where the site costs one prologue and
     one GEMM launch per call."""
-    from torch.profiler import ProfilerActivity, profile
-
     from fq.qlinear import QuantLinear, SitePrologue, fuse_site_gemms
     from fq.transforms import BlockHadamard, Transform
     d, q = 1024, 2 ** (bits - 1) - 1
@@ -453,19 +456,9 @@ def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bi
         for a, b in zip(f(x), sep):
             assert torch.equal(a, b)
     x, separate = xs[-1], separate[-1]
-    torch._dynamo.reset()
-    g = torch.compile(f, mode="reduce-overhead")
-    for _ in range(3):
-        torch.compiler.cudagraph_mark_step_begin()
-        got = g(x)
+    got, names = _compiled_and_profiled(f, x)
     for a, b in zip(got, separate):
         assert torch.equal(a, b)
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
-        torch.compiler.cudagraph_mark_step_begin()
-        g(x)
-        torch.cuda.synchronize()
-    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
     fq_names = [n for n in names if "fqk" in n or "prologue" in n]
     assert sum("prologue" in n for n in names) == 1, fq_names
     assert sum("prologue" not in n for n in fq_names) == 1, fq_names
@@ -477,8 +470,6 @@ def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(
     whatever N, so the stacked width changes no sum), eagerly and under torch.compile (CUDA
     graphs), where the site is one launch per call even when every consumer recomputes its
     input from a shared one, as GR00T's blocks do with silu(temb)."""
-    from torch.profiler import ProfilerActivity, profile
-
     from fq.qlinear import WeightOnlyLinear, fuse_site_gemms
     d = 1536
     mods = [WeightOnlyLinear(f"blk{i}.norm1.linear", torch.randint(-7, 8, (n, d), generator=rng, dtype=torch.int8),
@@ -497,18 +488,8 @@ def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(
         assert torch.equal(a, b)
     for a, b in zip([m(x) for m in mods], shared_separate):  # eager, one tensor: the stacked launch
         assert torch.equal(a, b)
-    torch._dynamo.reset()
-    g = torch.compile(f, mode="reduce-overhead")
-    for _ in range(3):
-        torch.compiler.cudagraph_mark_step_begin()
-        got = g(temb)
+    got, names = _compiled_and_profiled(f, temb)
     for a, b in zip(got, separate):
         assert torch.equal(a, b)
-    torch.cuda.synchronize()
-    with profile(activities=[ProfilerActivity.CUDA]) as prof:
-        torch.compiler.cudagraph_mark_step_begin()
-        g(temb)
-        torch.cuda.synchronize()
-    names = [e.name for e in prof.events() if e.device_type == torch.autograd.DeviceType.CUDA]
     fq_names = [n for n in names if "fqk" in n or "w4a16" in n.lower()]
     assert len(fq_names) == 1, fq_names
