@@ -147,6 +147,19 @@ class _StackedRows:
 
     _stack = None  # a property of the class that mixes this in: the stacked module, or None
 
+    def _register_weights(self, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None,
+                          bits: int) -> None:
+        """The consumer's own weight buffers (packed INT4 or INT8 codes, float32 scales and bias)
+        and its ``columns`` in a stacked module, None until :func:`fuse_site_gemms` sets them.
+        The consumer holds its columns, not a lookup by name: compiled layers that share code (a
+        graph break in every decoder layer) would otherwise be guarded on each layer's name and
+        recompiled per layer."""
+        self.out_features, self.in_features = codes.shape
+        self.register_buffer("weight_codes", pack_int4(codes) if bits == 4 else codes.clone())
+        self.register_buffer("weight_scale", scales.detach().to(torch.float32).clone())
+        self.register_buffer("bias", None if bias is None else bias.detach().to(torch.float32).clone())
+        self.columns: tuple[int, int] | None = None
+
     def _apply(self, fn, recurse=True):
         super()._apply(fn, recurse)
         self.view_stacked()
@@ -177,16 +190,8 @@ class QuantLinear(_StackedRows, nn.Module):
             raise SiteError(f"consumer '{name}': weight codes exceed +-{q} for {bits} bits")
         self.name = name
         self.bits = bits
-        self.out_features, self.in_features = codes.shape
-        self.register_buffer("weight_codes", pack_int4(codes) if bits == 4 else codes.clone())
-        self.register_buffer("weight_scale", scales.detach().to(torch.float32).clone())
-        self.register_buffer("bias", None if bias is None else bias.detach().to(torch.float32).clone())
+        self._register_weights(codes, scales, bias, bits)
         self.prologue = prologue
-        # this consumer's output columns in its site's stacked GEMM (set by fuse_site_gemms). The
-        # consumer holds them, not a lookup by name: compiled layers that share code (a graph
-        # break in every decoder layer) would otherwise be guarded on each layer's name and
-        # recompiled per layer.
-        self.columns: tuple[int, int] | None = None
         self._unpacked: torch.Tensor | None = None
         self._op_checked = False
         # Callers that read ``proj.weight.dtype`` / ``.device`` (lerobot's pi0.5 does) see the
@@ -242,6 +247,27 @@ class QuantLinear(_StackedRows, nn.Module):
         return f"{self.name}: in={self.in_features}, out={self.out_features}, W{self.bits}A{self.prologue.bits}"
 
 
+def _register_stacked_weights(owner: nn.Module, consumers: list) -> None:
+    """The consumers' weight rows, scales and biases stacked in order as ``owner``'s buffers
+    (bias + 0 where a consumer has none: exact), with ``columns[name]`` = each consumer's
+    [n0, n1), ``in_features`` and ``out_features``."""
+    owner.in_features = consumers[0].in_features
+    owner.columns: dict[str, tuple[int, int]] = {}
+    n0 = 0
+    for c in consumers:
+        owner.columns[c.name] = (n0, n0 + c.out_features)
+        n0 += c.out_features
+    owner.out_features = n0
+    dev = consumers[0].weight_codes.device
+    owner.register_buffer("weight_codes", torch.cat([c.weight_codes for c in consumers]))
+    owner.register_buffer("weight_scale", torch.cat([c.weight_scale for c in consumers]))
+    bias = None
+    if any(c.bias is not None for c in consumers):
+        bias = torch.cat([c.bias if c.bias is not None else torch.zeros(c.out_features, device=dev)
+                          for c in consumers])
+    owner.register_buffer("bias", bias)
+
+
 class SiteGemm(nn.Module):
     """Eq. (integer) for every consumer of one site in one GEMM: their weight rows stacked, so a
     q/k/v or gate/up site costs one prologue and one GEMM launch instead of one per consumer.
@@ -259,21 +285,7 @@ class SiteGemm(nn.Module):
                 raise SiteError(f"consumers '{first.name}' and '{c.name}' cannot share one GEMM: "
                                 "they need the same site prologue, width and bits")
         self.bits = first.bits
-        self.in_features = first.in_features
-        self.columns: dict[str, tuple[int, int]] = {}
-        n0 = 0
-        for c in consumers:
-            self.columns[c.name] = (n0, n0 + c.out_features)
-            n0 += c.out_features
-        self.out_features = n0
-        dev = first.weight_codes.device
-        self.register_buffer("weight_codes", torch.cat([c.weight_codes for c in consumers]))
-        self.register_buffer("weight_scale", torch.cat([c.weight_scale for c in consumers]))
-        bias = None
-        if any(c.bias is not None for c in consumers):  # + 0 where a consumer has none: exact
-            bias = torch.cat([c.bias if c.bias is not None else torch.zeros(c.out_features, device=dev)
-                              for c in consumers])
-        self.register_buffer("bias", bias)
+        _register_stacked_weights(self, consumers)
         self._cache: tuple | None = None
         self._unpacked: torch.Tensor | None = None
         self._op_checked = False
@@ -337,13 +349,7 @@ class WeightOnlyLinear(_StackedRows, nn.Module):
         self.bits = bits
         self.backend = backend
         self._op_checked = False
-        self.out_features, self.in_features = codes.shape
-        self.register_buffer("weight_codes", pack_int4(codes) if bits == 4 else codes.clone())
-        self.register_buffer("weight_scale", scales.detach().to(torch.float32).clone())
-        self.register_buffer("bias", None if bias is None else bias.detach().to(torch.float32).clone())
-        # this consumer's output columns in its site's SiteWeightOnly (set by fuse_site_gemms),
-        # held here rather than looked up by name (see QuantLinear.columns)
-        self.columns: tuple[int, int] | None = None
+        self._register_weights(codes, scales, bias, bits)
         self.stacked: SiteWeightOnly | None = None
 
     @property
@@ -418,24 +424,9 @@ class SiteWeightOnly(nn.Module):
                                 f"W{first.bits} vs W{c.bits})")
         self.site = first.site
         self.bits = first.bits
-        self.in_features = first.in_features
-        self.columns: dict[str, tuple[int, int]] = {}
-        self.with_bias: dict[tuple[int, int], bool] = {}  # by columns: which consumers have a bias
-        n0 = 0
-        for c in consumers:
-            cols = (n0, n0 + c.out_features)
-            self.columns[c.name] = cols
-            self.with_bias[cols] = c.bias is not None
-            n0 += c.out_features
-        self.out_features = n0
-        dev = first.weight_codes.device
-        self.register_buffer("weight_codes", torch.cat([c.weight_codes for c in consumers]))
-        self.register_buffer("weight_scale", torch.cat([c.weight_scale for c in consumers]))
-        bias = None
-        if any(c.bias is not None for c in consumers):
-            bias = torch.cat([c.bias if c.bias is not None else torch.zeros(c.out_features, device=dev)
-                              for c in consumers])
-        self.register_buffer("bias", bias)
+        _register_stacked_weights(self, consumers)
+        # by columns: which consumers have a bias
+        self.with_bias: dict[tuple[int, int], bool] = {self.columns[c.name]: c.bias is not None for c in consumers}
         self._cache: tuple | None = None
 
     def _apply(self, fn, recurse=True):

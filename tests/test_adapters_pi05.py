@@ -31,6 +31,7 @@ from fq.presets import load_preset
 from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear, fuse_site_gemms
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
+from adapter_fixtures import fuse_into_deployment_layout
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = PI05_TINY
@@ -261,14 +262,7 @@ def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, specs
     model, sites = _quantize(policy, specs, stats, "fq_w4a4")
     unfused = _outputs(adapter, policy, model)
 
-    def multi(kind):
-        return sum(sum(isinstance(m, kind) for m in qs.modules.values()) > 1 for qs in sites)
-    n_fused = multi(QuantLinear) + multi(WeightOnlyLinear)
-    assert multi(WeightOnlyLinear) == 1 and fuse_site_gemms(model) == n_fused
-    ada = [m for m in model.modules() if isinstance(m, WeightOnlyLinear)]
-    stack = ada[0].stacked
-    assert all(m.stacked is stack for m in ada) and stack.out_features == sum(m.out_features for m in ada)
-    assert all(m.weight_codes.data_ptr() == stack.weight_codes[m.columns[0]:].data_ptr() for m in ada)
+    n_fused = fuse_into_deployment_layout(model, sites)
     assert torch.equal(_outputs(adapter, policy, model), unfused)
     preset = load_preset("fq_w4a4")
     save_quantized(tmp_path, model, sites, preset=preset, source_id=policy.source_id, source_revision=None,
