@@ -254,8 +254,8 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
 
     A fused weight-only site (:class:`fq.qlinear.SiteWeightOnly`) counts one launch per distinct
     input *value*: GR00T recomputes ``silu(temb)`` in every DiT block, so eagerly each consumer
-    gets a fresh tensor and runs the whole stacked GEMV, while the compiled graphs the profile
-    times merge those identical calls into one (:mod:`fq.compile_passes`). pi0.5 hands all its
+    gets a fresh tensor and launches its own rows, while the compiled graphs the profile times
+    merge those identical calls into one launch of the stacked GEMV (:mod:`fq.compile_passes`). pi0.5 hands all its
     adaRMS ``dense`` the same ``cond`` tensor: one launch per step either way."""
     from ..qlinear import QuantLinear, WeightOnlyLinear
     counts: dict[tuple, int] = {}
