@@ -63,8 +63,9 @@ def test_run_policy_shapes_times_each_distinct_shape_once(monkeypatch):
         calls.append(("gemm", ms[0], K, N))
         return [{"bf16_us": 1e-3 * K * N / 1e3 + ms[0], "w4a4_us": 2.0 + ms[0], "w8a8_us": 3.0 + ms[0]}]
 
-    def fake_w4a16(bw, log=print, shapes=(), ms=()):
-        calls.append(("w4a16", ms[0]) + shapes[0])
+    def fake_w4a16(bw, log=print, shapes=()):
+        (K, N, ms), = shapes
+        calls.append(("w4a16", ms[0], K, N))
         return [{"bf16_us": 8.0, "w4a16_us": 4.0}]
     monkeypatch.setattr(kb, "run_shapes", fake_shapes)
     monkeypatch.setattr(kb, "w4a16_rows", fake_w4a16)

@@ -290,13 +290,20 @@ def write_tuning(path: Path, entries: list[dict], device: str, meta: dict) -> di
     return doc
 
 
-def w4a16_rows(bw, log=print, shapes=((1536, 3072), (1536, 9216)), ms=(1, 8, 32)):
-    """Weight-only INT4 against BF16; by default AdaLN-modulation-like shapes (GR00T DiT:
-    1536 -> 2 x 1536 or 6 x 1536)."""
+W4A16_SHAPES = (
+    (1536, 3072, (1, 8, 32)),   # GR00T N1.7 DiT AdaLN modulation: 1536 -> 2 x 1536
+    (1536, 9216, (1, 8, 32)),   # 1536 -> 6 x 1536
+    (1024, 37 * 3072, (1,)),    # pi0.5's stacked adaRMS site: 37 modulation linears in one GEMV
+)
+
+
+def w4a16_rows(bw, log=print, shapes=W4A16_SHAPES):
+    """Weight-only INT4 against BF16 at ``shapes``, (K, N, token counts) each; by default the
+    AdaLN/adaRMS modulation shapes of the policies."""
     from fq import kernels
     from fq.quant import pack_int4
     rows = []
-    for K, N in shapes:
+    for K, N, ms in shapes:
         g = torch.Generator(device="cuda").manual_seed(7)
         Wb = [torch.randn(N, K, device="cuda", dtype=torch.bfloat16, generator=g) / K ** 0.5 for _ in range(NCOPY)]
         W4 = [pack_int4(torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g)) for _ in range(NCOPY)]
@@ -365,7 +372,7 @@ def run_policy_shapes(sets: dict[str, list[dict]], bw, rate, log=print) -> dict:
     for key in sorted({shape(r) for rows in sets.values() for r in rows}):
         weight_only, M, K, N = key
         if weight_only:
-            timed[key] = w4a16_rows(bw, log=log, shapes=((K, N),), ms=(M,))[0]
+            timed[key] = w4a16_rows(bw, log=log, shapes=((K, N, (M,)),))[0]
         else:
             timed[key] = run_shapes({f"{K}x{N}": (K, N)}, [M], bw, rate, log=log)[0]
     out = {}
