@@ -6,7 +6,10 @@ imports these fixtures by name; each module gets its own tiny policy, sites and 
 import pytest
 import torch
 
+from fq.adapters.base import LoadedPolicy
+from fq.checkpoint import load_quantized, model_fingerprint, save_quantized
 from fq.model import calibrate
+from fq.presets import load_preset
 from fq.qlinear import QuantLinear, WeightOnlyLinear, fuse_site_gemms
 
 
@@ -59,3 +62,23 @@ def fuse_into_deployment_layout(model, sites) -> int:
     assert all(m.stacked is stack for m in ada) and stack.out_features == sum(m.out_features for m in ada)
     assert all(m.weight_codes.data_ptr() == stack.weight_codes[m.columns[0]:].data_ptr() for m in ada)
     return n_fused
+
+
+def check_deployment_layout_save_reload(adapter, policy, model, sites, preset_name, tmp_path):
+    """The deployment layout (fuse_into_deployment_layout) gives the quantized tiny policy's
+    actions bit for bit; a checkpoint saved from it reloads to them; fusing the reloaded model
+    finds the same sites (the loader keeps each weight-only consumer's site) and keeps them."""
+    def outputs(m):
+        return adapter.heldout_outputs(LoadedPolicy(m, policy.source_id, None, policy.handle), None)
+
+    unfused = outputs(model)
+    n_fused = fuse_into_deployment_layout(model, sites)
+    assert torch.equal(outputs(model), unfused)
+    preset = load_preset(preset_name)
+    save_quantized(tmp_path, model, sites, preset=preset, source_id=policy.source_id, source_revision=None,
+                   source_fingerprint=model_fingerprint(policy.model))
+    fresh = adapter.load("tiny")
+    load_quantized(tmp_path, fresh.model, preset=preset, backend="reference")
+    assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
+    assert fuse_site_gemms(fresh.model) == n_fused
+    assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))

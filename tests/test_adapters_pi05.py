@@ -23,15 +23,14 @@ from torch import nn
 from fq.adapters.base import LoadedPolicy
 from fq.adapters.pi05 import BACKBONE, EXPERT, PI05Adapter, pi05_sites
 from fq.adapters.registry import get_adapter
-from fq.checkpoint import load_quantized, model_fingerprint, save_quantized
 from fq.fidelity import fidelity_metrics
 from fq.model import calibrate, fold_model, quantize_model
 from fq.policies import PI05_TINY, CheckpointLoadError, build_pi05, save_checkpoint
 from fq.presets import load_preset
-from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear, fuse_site_gemms
+from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
-from adapter_fixtures import fuse_into_deployment_layout
+from adapter_fixtures import check_deployment_layout_save_reload
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = PI05_TINY
@@ -260,18 +259,7 @@ def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, specs
     W4A16 GEMV for the AdaLN site (fuse_site_gemms) give the same actions, a checkpoint saved
     from it reloads to them, and fusing the reloaded model keeps them."""
     model, sites = _quantize(policy, specs, stats, "fq_w4a4")
-    unfused = _outputs(adapter, policy, model)
-
-    n_fused = fuse_into_deployment_layout(model, sites)
-    assert torch.equal(_outputs(adapter, policy, model), unfused)
-    preset = load_preset("fq_w4a4")
-    save_quantized(tmp_path, model, sites, preset=preset, source_id=policy.source_id, source_revision=None,
-                   source_fingerprint=model_fingerprint(policy.model))
-    fresh = adapter.load("tiny")
-    load_quantized(tmp_path, fresh.model, preset=preset, backend="reference")
-    assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
-    assert fuse_site_gemms(fresh.model) == n_fused  # the loader keeps each weight-only consumer's site
-    assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
+    check_deployment_layout_save_reload(adapter, policy, model, sites, "fq_w4a4", tmp_path)
 
 
 # ------------------------------------------------------------------------------ real-checkpoint path + CLI
