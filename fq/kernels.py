@@ -153,8 +153,8 @@ def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
             raise KernelTuningError(f"{where}: bits must be 4 or 8, got {ints[0]}")
         if min(ints[1:4]) <= 0:
             raise KernelTuningError(f"{where}: M, K and N must be positive")
-        if not 1 <= ints[4] <= 8:
-            raise KernelTuningError(f"{where}: unknown kernel kind {ints[4]} (linear_cfg kinds are 1-8)")
+        if not 1 <= ints[4] <= 9:
+            raise KernelTuningError(f"{where}: unknown kernel kind {ints[4]} (linear_cfg kinds are 1-9)")
         rows.append(tuple(ints))
     return doc["device"], rows
 

@@ -37,7 +37,7 @@ def test_read_tuning_returns_rows_in_the_extension_order(tmp_path):
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1}]}, "configs[0]: needs the fields"),
     ({"device": DEV, "configs": [{"bits": 5, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "bits must be 4 or 8"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 0, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "positive"),
-    ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 9, "p": [2, 1, 1]}]}, "kind 9"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 10, "p": [2, 1, 1]}]}, "kind 10"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1]}]}, "list of 3"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1.5, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "integers"),
 ])

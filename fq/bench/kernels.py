@@ -193,7 +193,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                 for nt_, wr in [(n, w) for n in nts for w in {2: (1, 2, 4), 4: (2, 4), 6: (2, 4), 8: (2, 4)}[n]]:
                     for split in (1, 2, 4, 8):
                         if split <= (K + 127) // 128:
-                            cfgs.append((1, nt_, wr, split))
+                            cfgs += [(1, nt_, wr, split), (9, nt_, wr, split)]  # 9: lean stage issue
                 for wr in (2, 4) if nt == 8 else (2,):  # resident activations (5; 8: deep ring), one
                     for kind in (5, 8):                    # wave or half a wave; refused if they do not fit
                         cfgs += [(kind, nt, wr, 0), (kind, nt, wr, 66)]

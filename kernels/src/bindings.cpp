@@ -109,7 +109,8 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // native s4 MMA, 3 wgmma (sm_90a), 4 wgmma with 2-CTA clusters sharing the weight tile (multicast),
 // 5 small-M kernel with the activations resident in shared memory (p2: CTAs, 0 = one wave), 6 the
 // same with the native s4 MMA (tests of the sm_8x path), 8 kind 5 with a ring twice as deep.
-// 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4). Auto dispatch uses kinds 1
+// 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4), 9 kind 1 with the lean stage
+// issue (per-thread copy pointers computed once; INT4 through the s8 MMA). Auto dispatch uses kinds 1
 // and 3; the others are chosen explicitly until a sweep shows where they win (docs/kernels.md).
 // p0..p2: small-M (nt, wr, split) or wgmma (wgm, wgn, bn); p3: the wgmma kinds' split-K (0: none).
 // Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
@@ -195,7 +196,7 @@ int64_t set_tuning(std::string device, at::IntArrayRef rows) {
     const int64_t* r = &rows[i];
     TORCH_CHECK(r[0] == 4 || r[0] == 8, "fq::set_tuning: row ", i / 9, ": bits must be 4 or 8, got ", r[0]);
     TORCH_CHECK(r[1] > 0 && r[2] > 0 && r[3] > 0, "fq::set_tuning: row ", i / 9, ": M, K, N must be positive");
-    TORCH_CHECK(r[4] >= 1 && r[4] <= 8, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
+    TORCH_CHECK(r[4] >= 1 && r[4] <= 9, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
     t[TunedKey{device, r[0], r[1], r[2], r[3]}] = TunedCfg{r[4], r[5], r[6], r[7], r[8]};
   }
   int64_t n = 0;
@@ -342,11 +343,12 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     } else {
       skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
     }
-  } else if (kind == 1 || kind == 2) {
+  } else if (kind == 1 || kind == 2 || kind == 9) {
     fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
     if (p0 > 0) c.nt = static_cast<int>(p0);
     if (p1 > 0) c.wr = static_cast<int>(p1);
     if (p2 > 0) c.split = static_cast<int>(p2);
+    c.lean = kind == 9 ? 1 : 0;  // INT4 through the s8 MMA on every architecture
     skinny(c, kind == 2 && wbits == 4);
   } else if (kind == 5 || kind == 6 || kind == 8) {
     fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);

@@ -80,6 +80,54 @@ FQ_DEV void load_weight_slices(uint32_t dst0, const uint8_t* W, size_t wrow, int
   }
 }
 
+// Lean stage issue (kind 9). The 16-byte pieces one thread copies per stage (piece j at
+// i = j * THREADS + tid of load_weight_slices / load_B) all have the same channel piece p and K
+// slice kk, and their rows step by RSTEP = THREADS / (P * KS). So a thread needs, per operand,
+// one global pointer, one shared-memory offset, its last valid local chunk and the validity of
+// each piece's row, all computed once; a stage adds its chunk offset to the pointer and compares
+// its chunk index. The same bytes land in the same places as through the generic loaders.
+template <int P, int KS, int PER, int CHUNK_BYTES, int SLICE, int STRIDE>
+struct CopyPlan {
+  static_assert(THREADS % (P * KS) == 0, "a thread's pieces share p and kk");
+  static constexpr int RSTEP = THREADS / (P * KS);
+  static_assert(PER >= 1 && PER <= 32, "pieces per thread");
+  const uint8_t* src;  // piece 0 at the CTA's first chunk
+  const uint8_t* safe; // any valid address: the source of a zero-filled piece
+  size_t row_step;     // RSTEP rows of the global matrix, in bytes
+  uint32_t dst;        // piece 0's offset inside a ring slot
+  int lim;             // piece valid at local stage st iff st * KS < lim (K tail, CTA range, kk)
+  uint32_t rows_ok;    // bit j: piece j's row exists
+
+  // rows from row0 (rows_left of them exist), row_bytes apart; chunks [c_begin, c_begin + nchunks)
+  // of KC; a piece covers piece_ch channels of K.
+  FQ_DEV CopyPlan(const uint8_t* base, size_t row_bytes, int row0, int rows_left, int c_begin, int nchunks, int KC,
+                  int K, int piece_ch, int tid) {
+    const int p = tid % P, kk = (tid / P) % KS, r0 = tid / (P * KS);
+    src = base + static_cast<size_t>(row0 + r0) * row_bytes + static_cast<size_t>(c_begin + kk) * CHUNK_BYTES + p * 16;
+    safe = base;
+    row_step = static_cast<size_t>(RSTEP) * row_bytes;
+    dst = static_cast<uint32_t>(kk * SLICE + r0 * STRIDE + p * 16);
+    // only the matrix's last chunk can end before a piece: valid local chunks are cl < nchunks,
+    // less the last one where it is the matrix's last and this piece starts past K
+    const bool tail_out = (c_begin + nchunks == KC) && ((KC - 1) * BK + p * piece_ch >= K);
+    lim = nchunks - (tail_out ? 1 : 0) - kk;
+    rows_ok = 0;
+#pragma unroll
+    for (int j = 0; j < PER; ++j) rows_ok |= (r0 + j * RSTEP < rows_left ? 1u : 0u) << j;
+  }
+
+  FQ_DEV void issue(uint32_t slot, int st) const {
+    const bool stage_ok = st * KS < lim;
+    const uint8_t* q = src + static_cast<size_t>(st) * (KS * CHUNK_BYTES);
+#pragma unroll
+    for (int j = 0; j < PER; ++j) {
+      const bool ok = stage_ok && ((rows_ok >> j) & 1u);
+      cp_async16(slot + dst + j * RSTEP * STRIDE, ok ? q : safe, ok);
+      q += row_step;
+    }
+  }
+};
+
 // A warp's partial tile (its K slice `ks`, row tile `rt`) -> shared memory [ks][token][row].
 template <typename C, int NT, typename Acc>
 FQ_DEV void write_partials(Acc* red, const Acc (&acc)[NT][4], int ks, int rt, int gq, int tq) {
@@ -198,11 +246,12 @@ FQ_DEV void mma_chunk_int(int (&acc)[NT][4], uint32_t As, uint32_t Bs, int row, 
   }
 }
 
-template <int MODE, typename T16, int NT, int RT>
+template <int MODE, typename T16, int NT, int RT, bool LEAN>
 __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int split, int* __restrict__ ws,
                                                              int* __restrict__ ctr) {
   using C = Tr<MODE, NT, RT>;
   using Acc = typename std::conditional<MODE == W4A16, float, int>::type;
+  static_assert(!LEAN || MODE != W4A16, "the lean stage issue is written for the integer modes");
   constexpr int STAGES = C::STAGES;
   constexpr int KS = C::KS;
   extern __shared__ __align__(16) uint8_t smem[];
@@ -245,7 +294,50 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     }
   };
 
+  Acc acc[NT][4];
+#pragma unroll
+  for (int b = 0; b < NT; ++b)
+#pragma unroll
+    for (int c = 0; c < 4; ++c) acc[b][c] = 0;
+
   pdl_trigger();
+  if constexpr (LEAN) {
+    const CopyPlan<C::AP, KS, C::A_PIECES / THREADS, C::AROW, C::A_SLICE, C::ASTRIDE> pa(
+        W, wrow, n0, N - n0, c_begin, nchunks, KC, K, C::WBITS == 4 ? 32 : 16, tid);
+    const CopyPlan<C::BP, KS, C::B_PIECES / THREADS, C::BROW, C::B_SLICE, C::BSTRIDE> pb(
+        Bg, brow, m0, M - m0, c_begin, nchunks, KC, K, 16 * BK / C::BROW, tid);
+#pragma unroll
+    for (int s = 0; s < STAGES - 1; ++s) {  // weights first: they do not depend on the preceding kernel
+      if (s < nst) pa.issue(sbase + s * C::STAGE_BYTES, s);
+      cp_async_commit();
+    }
+    pdl_wait();
+#pragma unroll
+    for (int s = 0; s < STAGES - 1; ++s) {
+      if (s < nst) pb.issue(sbase + s * C::STAGE_BYTES + C::A_BYTES, s);
+      cp_async_commit();
+    }
+    const int row = rt * 16 + gq;
+    // this thread's operand offsets inside a slot (mma_chunk_int then adds only constants)
+    const uint32_t a_off = ks * C::A_SLICE + row * C::ASTRIDE + tq * (C::WBITS == 8 ? 32 : 16);
+    const uint32_t b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 32;
+    uint32_t cur = sbase, nxt = sbase + (STAGES - 1) * C::STAGE_BYTES;  // slots of stages it, it + STAGES - 1
+    const uint32_t last = sbase + (STAGES - 1) * C::STAGE_BYTES;
+    for (int it = 0; it < nst; ++it) {
+      cp_async_wait<STAGES - 2>();
+      __syncthreads();
+      const int nx = it + STAGES - 1;
+      if (nx < nst) {
+        pa.issue(nxt, nx);
+        pb.issue(nxt + C::A_BYTES, nx);
+      }
+      cp_async_commit();
+      if (it * KS + ks < nchunks)  // warp-uniform: this slice has a chunk in this stage
+        mma_chunk_int<MODE, NT>(acc, cur + a_off, cur + b_off, 0, 0, 0, C::ASTRIDE, C::BSTRIDE);
+      cur = cur == last ? sbase : cur + C::STAGE_BYTES;
+      nxt = nxt == last ? sbase : nxt + C::STAGE_BYTES;
+    }
+  } else {
   // Weights first: they do not depend on the preceding kernel.
 #pragma unroll
   for (int s = 0; s < STAGES - 1; ++s) {
@@ -258,12 +350,6 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     if (s < nst) load_B(s, s);
     cp_async_commit();
   }
-
-  Acc acc[NT][4];
-#pragma unroll
-  for (int b = 0; b < NT; ++b)
-#pragma unroll
-    for (int c = 0; c < 4; ++c) acc[b][c] = 0;
 
   for (int it = 0; it < nst; ++it) {
     cp_async_wait<STAGES - 2>();
@@ -322,6 +408,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     } else {
       mma_chunk_int<MODE, NT>(acc, As, Bs, row, gq, tq, C::ASTRIDE, C::BSTRIDE);
     }
+  }
   }
 
   // ---- per-slice partial tiles -> shared memory [ks][token][row], reduced over ks -------------
@@ -528,10 +615,10 @@ cudaError_t launch_resident_t(const GemmArgs& g, int ctas, cudaStream_t stream, 
   return cudaLaunchKernelEx(&cfg, kern, g);
 }
 
-template <int MODE, typename T16, int NT, int RT>
+template <int MODE, typename T16, int NT, int RT, bool LEAN = false>
 cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
   using C = Tr<MODE, NT, RT>;
-  auto kern = skinny_kernel<MODE, T16, NT, RT>;
+  auto kern = skinny_kernel<MODE, T16, NT, RT, LEAN>;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
   if (e != cudaSuccess) return e;
   // Short K uses fewer ring slots than STAGES (slot s < stages of the CTA): allocate only those,
@@ -548,7 +635,8 @@ cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStre
 
 // Instantiated (nt, wr) pairs (compile time matters for the all-architecture CI build):
 //   integer modes: (2,1) (2,2) (2,4) (4,1) (4,2) (4,4) (6,2) (6,4) (8,2) (8,4);
-//   W4A16: (1,1) (2,1) (4,2) (8,4).
+//   W4A16: (1,1) (2,1) (4,2) (8,4);
+//   lean stage issue (c.lean, kind 9): the integer pairs, INT4 through the s8 MMA and INT8.
 // nt = 6 (48-token groups) is for 33-48 tokens (GR00T's DiT runs 41): a quarter less MMA work and
 // activation bytes per stage than nt = 8, so a third ring stage fits; explicit only (linear_cfg,
 // the sweep) until a sweep shows where it wins.
@@ -565,6 +653,22 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
       case 42: return launch_t<MODE, T16, 4, 2>(g, c, ws, ctr, st, pdl);
       case 84: return launch_t<MODE, T16, 8, 4>(g, c, ws, ctr, st, pdl);
       default: break;
+    }
+  } else if (c.lean) {
+    if constexpr (MODE == W4A4_S8 || MODE == W8A8) {
+      switch (key) {
+        case 21: return launch_t<MODE, T16, 2, 1, true>(g, c, ws, ctr, st, pdl);
+        case 22: return launch_t<MODE, T16, 2, 2, true>(g, c, ws, ctr, st, pdl);
+        case 24: return launch_t<MODE, T16, 2, 4, true>(g, c, ws, ctr, st, pdl);
+        case 41: return launch_t<MODE, T16, 4, 1, true>(g, c, ws, ctr, st, pdl);
+        case 42: return launch_t<MODE, T16, 4, 2, true>(g, c, ws, ctr, st, pdl);
+        case 44: return launch_t<MODE, T16, 4, 4, true>(g, c, ws, ctr, st, pdl);
+        case 62: return launch_t<MODE, T16, 6, 2, true>(g, c, ws, ctr, st, pdl);
+        case 64: return launch_t<MODE, T16, 6, 4, true>(g, c, ws, ctr, st, pdl);
+        case 82: return launch_t<MODE, T16, 8, 2, true>(g, c, ws, ctr, st, pdl);
+        case 84: return launch_t<MODE, T16, 8, 4, true>(g, c, ws, ctr, st, pdl);
+        default: break;
+      }
     }
   } else {
     switch (key) {

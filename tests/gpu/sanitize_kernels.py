@@ -12,7 +12,7 @@ from fq.quant import pack_int4  # noqa: E402
 kernels.load()
 # --kinds 1,3,5: run only these linear_cfg kinds (the prologue and W4A16 always run), so a kind
 # that faults can be told apart from the rest, each in its own process.
-kinds = {1, 2, 3, 4, 5, 7, 8}
+kinds = {1, 2, 3, 4, 5, 7, 8, 9}
 if "--kinds" in sys.argv:
     kinds = {int(k) for k in sys.argv[sys.argv.index("--kinds") + 1].split(",") if k}
 
@@ -39,6 +39,8 @@ for bits in (4, 8):
     cfg(1, codes, delta, wq, s, b, bits, 8, 4, 3, torch.bfloat16)      # small M, split 3
     cfg(1, codes, delta, wq, s, b, bits, 2, 1, 1, torch.float32)       # token groups
     cfg(1, codes, delta, wq, s, b, bits, 6, 2, 2, torch.bfloat16)      # 48-token groups
+    cfg(9, codes, delta, wq, s, b, bits, 8, 4, 3, torch.bfloat16)      # lean stage issue, split 3
+    cfg(9, codes, delta, wq, s, b, bits, 2, 1, 1, torch.float32)
     cfg(5, codes, delta, wq, s, b, bits, 8, 2, 3, torch.bfloat16)      # resident activations
     cfg(8, c16, d16, wq, s, b, bits, 2, 2, 5, torch.bfloat16)          # the same, deep ring
     if bits == 4:

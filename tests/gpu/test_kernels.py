@@ -171,7 +171,7 @@ SKINNY_CFGS = [(2, 1, 1), (2, 1, 3), (4, 2, 8), (8, 4, 1), (8, 4, 4), (8, 2, 2),
                (6, 2, 1), (6, 4, 3)]
 
 
-@pytest.mark.parametrize("bits,kind", [(4, 1), (4, 2), (8, 1)])  # kind 2: the sm_8x INT4-MMA path
+@pytest.mark.parametrize("bits,kind", [(4, 1), (4, 2), (8, 1), (4, 9), (8, 9)])  # 2: the sm_8x INT4 MMA; 9: lean issue
 @pytest.mark.parametrize("nt,wr,split", SKINNY_CFGS)
 def test_skinny_paths(rng, bits, kind, nt, wr, split):
     for m, k, n in [(nt * 8, 1280, 320), (nt * 8 - 3, 1056, 200), (3 * nt * 8 + 1, 2048, 128)]:
@@ -346,7 +346,7 @@ def test_require_names_the_op():
 @pytest.mark.skipif(shutil.which("compute-sanitizer") is None, reason="compute-sanitizer not on PATH")
 def test_compute_sanitizer_memcheck():
     env = dict(os.environ, PYTHONPATH=str(HERE.parents[1]))
-    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8) if k not in SKIP_KINDS)
+    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8, 9) if k not in SKIP_KINDS)
     proc = subprocess.run(["compute-sanitizer", "--tool", "memcheck", "--error-exitcode", "3", sys.executable,
                            str(HERE / "sanitize_kernels.py"), "--kinds", kinds], capture_output=True, text=True,
                           env=env, timeout=900)
