@@ -246,6 +246,35 @@ FQ_DEV void mma_chunk_int(int (&acc)[NT][4], uint32_t As, uint32_t Bs, int row, 
   }
 }
 
+// INT8 weights in the lean kernel: one 128-channel chunk through ldmatrix, which delivers each
+// MMA's A fragment {a0, a1, a2, a3} and B fragment {b0, b1} in register order (the 16-byte shared
+// loads of mma_chunk_int leave rows g and g + 8 in separate register quads, which costs four
+// register moves per fragment). K-step s takes channels [32 s, 32 s + 32) of the chunk in the
+// MMA's own k order for both operands; the integer sum is the same in any order.
+// a_lane: this lane's ldmatrix row of the weight slice (row rt*16 + (lane & 7) + 8 ((lane >> 3) & 1),
+// byte 16 (lane >> 4)); b_lane: its token row of tile 0 (token lane & 7, byte 16 (lane >> 3)).
+FQ_DEV void ldsm_x4(uint32_t addr, uint32_t& r0, uint32_t& r1, uint32_t& r2, uint32_t& r3) {
+  asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0,%1,%2,%3}, [%4];\n"
+               : "=r"(r0), "=r"(r1), "=r"(r2), "=r"(r3)
+               : "r"(addr));
+}
+template <int NT>
+FQ_DEV void mma_chunk_s8_ldsm(int (&acc)[NT][4], uint32_t a_lane, uint32_t b_lane, int bstride) {
+  uint32_t a[4][4];
+#pragma unroll
+  for (int s = 0; s < 4; ++s) ldsm_x4(a_lane + 32 * s, a[s][0], a[s][1], a[s][2], a[s][3]);
+#pragma unroll
+  for (int j = 0; j < NT; ++j) {
+#pragma unroll
+    for (int h = 0; h < 2; ++h) {  // k-steps 2h, 2h + 1: b0, b1 of each
+      uint32_t b[4];
+      ldsm_x4(b_lane + j * 8 * bstride + 64 * h, b[0], b[1], b[2], b[3]);
+      mma_s8(acc[j], a[2 * h][0], a[2 * h][1], a[2 * h][2], a[2 * h][3], b[0], b[1]);
+      mma_s8(acc[j], a[2 * h + 1][0], a[2 * h + 1][1], a[2 * h + 1][2], a[2 * h + 1][3], b[2], b[3]);
+    }
+  }
+}
+
 template <int MODE, typename T16, int NT, int RT, bool LEAN>
 __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int split, int* __restrict__ ws,
                                                              int* __restrict__ ctr) {
@@ -317,10 +346,15 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
       if (s < nst) pb.issue(sbase + s * C::STAGE_BYTES + C::A_BYTES, s);
       cp_async_commit();
     }
-    const int row = rt * 16 + gq;
-    // this thread's operand offsets inside a slot (mma_chunk_int then adds only constants)
-    const uint32_t a_off = ks * C::A_SLICE + row * C::ASTRIDE + tq * (C::WBITS == 8 ? 32 : 16);
-    const uint32_t b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 32;
+    // this thread's operand offsets inside a slot (the chunk functions then add only constants)
+    uint32_t a_off, b_off;
+    if constexpr (MODE == W8A8) {  // ldmatrix rows (mma_chunk_s8_ldsm)
+      a_off = ks * C::A_SLICE + (rt * 16 + (lane & 7) + 8 * ((lane >> 3) & 1)) * C::ASTRIDE + 16 * (lane >> 4);
+      b_off = C::A_BYTES + ks * C::B_SLICE + (lane & 7) * C::BSTRIDE + 16 * (lane >> 3);
+    } else {
+      a_off = ks * C::A_SLICE + (rt * 16 + gq) * C::ASTRIDE + tq * 16;
+      b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 32;
+    }
     uint32_t cur = sbase, nxt = sbase + (STAGES - 1) * C::STAGE_BYTES;  // slots of stages it, it + STAGES - 1
     const uint32_t last = sbase + (STAGES - 1) * C::STAGE_BYTES;
     for (int it = 0; it < nst; ++it) {
@@ -332,8 +366,10 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
         pb.issue(nxt + C::A_BYTES, nx);
       }
       cp_async_commit();
-      if (it * KS + ks < nchunks)  // warp-uniform: this slice has a chunk in this stage
-        mma_chunk_int<MODE, NT>(acc, cur + a_off, cur + b_off, 0, 0, 0, C::ASTRIDE, C::BSTRIDE);
+      if (it * KS + ks < nchunks) {  // warp-uniform: this slice has a chunk in this stage
+        if constexpr (MODE == W8A8) mma_chunk_s8_ldsm<NT>(acc, cur + a_off, cur + b_off, C::BSTRIDE);
+        else mma_chunk_int<MODE, NT>(acc, cur + a_off, cur + b_off, 0, 0, 0, C::ASTRIDE, C::BSTRIDE);
+      }
       cur = cur == last ? sbase : cur + C::STAGE_BYTES;
       nxt = nxt == last ? sbase : nxt + C::STAGE_BYTES;
     }
