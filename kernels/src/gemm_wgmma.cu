@@ -251,12 +251,12 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
         load_w(slot, s);
         tma_load_2d(base + slot * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * slot);
       }
-    } else if (C::PU && tid >= 32) {
+    } else if constexpr (C::PU) {  // instances without unpackers have no ring to index here
       // ---------------------------- unpackers (warps 1..3) -------------------------------------
       // (lanes 1..31 of warp 0 stay idle: taking them in made `ut` negative, so the unpack
       // indexed shared memory below the tile: the launch failure of 2026-12-14)
       const int ut = tid - 32;  // 0 .. 95
-      for (int s = 0; s < KC; ++s) {
+      for (int s = 0; tid >= 32 && s < KC; ++s) {
         const int slot = s % STAGES, u = s % C::UST;
         mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
         if (s >= C::UST) mbar_wait(uempty_base + 8 * u, static_cast<uint32_t>((s / C::UST - 1) & 1));
