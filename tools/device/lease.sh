@@ -11,7 +11,8 @@
 # PARTS (default "tests sweep policy") picks the parts, SWEEP_MS (default "41 50") the token counts
 # swept; TABLE names a dispatch table to start from (the sweep merges into a copy of it).
 # Everything is written under $WORK (default /tmp/fq_lease) and packed into $OUT/lease.tgz every
-# 10 s, so a call cut short still brings back what it measured.
+# 10 s, so a call cut short still brings back what it measured. Back on the workstation,
+# tools/device/collect_lease.py lease.tgz --commit <hash> [--ship-table] files it under results/bench.
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 budget="${1:-560}"

@@ -1,0 +1,79 @@
+"""tools/device/collect_lease.py: what a lease brought back, filed under results/bench."""
+import importlib.util
+import json
+import tarfile
+from pathlib import Path
+
+import pytest
+
+from fq import kernels
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("collect_lease", ROOT / "tools" / "device" / "collect_lease.py")
+cl = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(cl)
+
+DEV = "NVIDIA H100 80GB HBM3"
+
+
+def _entry(M, us, kind=9):
+    return {"bits": 4, "M": M, "K": 1536, "N": 1536, "kind": kind, "p": [6, 2, 1], "us": us, "auto_us": 2 * us}
+
+
+def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41,), base=3.0):
+    work = tmp_path / f"work-{name}"
+    (work / "sweep-m41").mkdir(parents=True)
+    (work / "policy").mkdir()
+    (work / "gpu.txt").write_text(f"name, compute_cap, driver_version\n{device}, 9.0, 580.1\n")
+    (work / "tests.log").write_text("200 passed in 30.1s\n")
+    (work / "sweep-m41" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
+    (work / "tuning.json").write_text(json.dumps({"device": table_device,
+                                                  "configs": [_entry(m, base + m / 100) for m in entries]}))
+    (work / "policy" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
+        json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234"}))
+    tgz = tmp_path / name
+    with tarfile.open(tgz, "w:gz") as tf:
+        tf.add(work, arcname=".")
+    return tgz
+
+
+def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
+    out, tdir = tmp_path / "bench", tmp_path / "tuning"
+    filed = cl.collect(_lease(tmp_path), "f00dbee", "2026-12-18", out, ship_table=True, tuning_dir=tdir)
+    names = sorted(p.name for p in filed if p.parent == out)
+    assert names == ["gpu-tests-h100-2026-12-18.log", "policy-pi05-NVIDIA_H100-2026-12-18.json",
+                     "sweep-m41-h100-2026-12-18.json", "tuning-h100-2026-12-18.json"]
+    assert json.loads((out / "sweep-m41-h100-2026-12-18.json").read_text())["commit"] == "f00dbee"
+    # a file that names its commit keeps it
+    assert json.loads((out / "policy-pi05-NVIDIA_H100-2026-12-18.json").read_text())["commit"] == "abc1234"
+    dev, rows = kernels.read_tuning(tdir / "h100.json")
+    assert dev == DEV and [r[1] for r in rows] == [41] and rows[0][4] == 9
+
+
+def test_a_second_lease_gets_lettered_names_and_merges_into_the_shipped_table(tmp_path):
+    out, tdir = tmp_path / "bench", tmp_path / "tuning"
+    cl.collect(_lease(tmp_path, "a.tgz", entries=(41, 50)), "c1", "2026-12-18", out, True, tdir)
+    first = (out / "gpu-tests-h100-2026-12-18.log").read_text()
+    filed = cl.collect(_lease(tmp_path, "b.tgz", entries=(50,), base=2.0), "c2", "2026-12-18", out, True, tdir)
+    assert out / "gpu-tests-h100-2026-12-18b.log" in filed
+    assert (out / "gpu-tests-h100-2026-12-18.log").read_text() == first  # nothing overwritten
+    doc = json.loads((tdir / "h100.json").read_text())
+    assert [(e["M"], e["us"]) for e in doc["configs"]] == [(41, 3.41), (50, 2.5)]  # the later run's entry
+    assert [m["commit"] for m in doc["measured"]] == ["c1", "c2"]
+
+
+def test_a_table_made_on_another_device_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="made on 'NVIDIA H200'"):
+        cl.collect(_lease(tmp_path, table_device="NVIDIA H200"), "c", "2026-12-18", tmp_path / "b", False,
+                   tmp_path / "t")
+
+
+def test_a_lease_without_its_device_line_is_named(tmp_path):
+    work = tmp_path / "w"
+    work.mkdir()
+    (work / "tests.log").write_text("")
+    tgz = tmp_path / "x.tgz"
+    with tarfile.open(tgz, "w:gz") as tf:
+        tf.add(work, arcname=".")
+    with pytest.raises(FileNotFoundError, match="gpu.txt"):
+        cl.collect(tgz, "c", "2026-12-18", tmp_path / "b")

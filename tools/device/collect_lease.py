@@ -1,0 +1,124 @@
+"""File what one `tools/device/lease.sh` call brought back under results/bench/.
+
+    python tools/device/collect_lease.py LEASE.tgz --commit HASH [--date YYYY-MM-DD] [--ship-table]
+
+Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself
+does not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log, each
+sweep's JSON sweep-m<M>-<device>-<date>.json, the dispatch table tuning-<device>-<date>.json,
+the kernel and policy benchmark JSONs keep their own names. A name already taken gets a letter
+(b, c, ...), so nothing recorded before is overwritten. --ship-table also installs the table as
+fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a
+table already shipped for the same device (later entries replace earlier ones of the same shape).
+Prints what it filed; a JSON that does not name the commit gets it added under "commit".
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import re
+import shutil
+import sys
+import tarfile
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+
+from fq.bench.kernels import _slug, write_tuning  # noqa: E402
+from fq.kernels import TUNING_DIR, read_tuning  # noqa: E402
+
+
+def free_name(dest: Path) -> Path:
+    """dest, or dest with a letter after its stem (b, c, ...) when dest exists."""
+    if not dest.exists():
+        return dest
+    for c in "bcdefghijklmnopqrstuvwxyz":
+        alt = dest.with_name(f"{dest.stem}{c}{dest.suffix}")
+        if not alt.exists():
+            return alt
+    raise FileExistsError(f"{dest}: every lettered name is taken")
+
+
+def device_name(work: Path) -> str:
+    """The GPU's name from the lease's gpu.txt (nvidia-smi csv: a header, then name, cc, ...)."""
+    gpu = work / "gpu.txt"
+    if not gpu.is_file():
+        raise FileNotFoundError(f"{gpu}: the lease wrote no gpu.txt (did its test part run?)")
+    lines = [ln for ln in gpu.read_text().splitlines() if ln.strip() and not ln.startswith("name")]
+    if not lines:
+        raise ValueError(f"{gpu}: no device line")
+    return lines[0].split(",")[0].strip()
+
+
+def _with_commit(src: Path, dest: Path, commit: str) -> None:
+    doc = json.loads(src.read_text())
+    if isinstance(doc, dict) and not doc.get("commit"):
+        doc["commit"] = commit
+    dest.write_text(json.dumps(doc, indent=1) + "\n")
+
+
+def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = False,
+            tuning_dir: Path = TUNING_DIR) -> list[Path]:
+    filed = []
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        with tarfile.open(tgz) as tf:
+            tf.extractall(work, filter="data")
+        dev = device_name(work)
+        slug = _slug(dev)
+        out.mkdir(parents=True, exist_ok=True)
+
+        def put(src: Path, name: str, json_commit: bool = False) -> None:
+            dest = free_name(out / name)
+            if json_commit:
+                _with_commit(src, dest, commit)
+            else:
+                shutil.copyfile(src, dest)
+            filed.append(dest)
+
+        if (work / "tests.log").is_file():
+            put(work / "tests.log", f"gpu-tests-{slug}-{date}.log")
+        for d in sorted(work.glob("sweep-m*")):
+            m = re.fullmatch(r"sweep-m(\d+)", d.name)
+            if m and d.is_dir():
+                for j in sorted(d.glob("*.json")):
+                    put(j, f"sweep-m{m.group(1)}-{slug}-{date}.json", json_commit=True)
+        table = work / "tuning.json"
+        if table.is_file():
+            tdev, _ = read_tuning(table)  # a malformed table stops here, naming the entry
+            if tdev != dev:
+                raise ValueError(f"{table}: made on {tdev!r}, but the lease ran on {dev!r}")
+            put(table, f"tuning-{slug}-{date}.json")
+            if ship_table:
+                doc = json.loads(table.read_text())
+                shipped = tuning_dir / f"{slug}.json"
+                merged = write_tuning(shipped, doc["configs"], dev, {"date": date, "commit": commit,
+                                                                    "from": filed[-1].name})
+                read_tuning(shipped)
+                filed.append(shipped)
+                print(f"shipped {shipped} ({len(merged['configs'])} entries)")
+        for j in sorted(work.glob("kernels-*.json")) + sorted((work / "policy").glob("policy-*.json")):
+            put(j, j.name, json_commit=True)
+        for log in ("bench.log", "smoke.log"):
+            if (work / log).is_file():
+                put(work / log, f"{Path(log).stem}-{slug}-{date}.log")
+    return filed
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("tgz", type=Path)
+    ap.add_argument("--commit", required=True, help="the commit the lease ran (lease.sh's FQ_COMMIT)")
+    ap.add_argument("--date", default=dt.date.today().isoformat())
+    ap.add_argument("--out", type=Path, default=ROOT / "results" / "bench")
+    ap.add_argument("--ship-table", action="store_true")
+    args = ap.parse_args(argv)
+    for p in collect(args.tgz, args.commit, args.date, args.out, args.ship_table):
+        print(p.relative_to(ROOT) if p.is_relative_to(ROOT) else p)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
