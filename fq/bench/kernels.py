@@ -93,7 +93,8 @@ def int8_rate():
     return 2 * n ** 3 / (t * 1e-6) / 1e12
 
 
-def _slug(name: str) -> str:
+def device_slug(name: str) -> str:
+    """The short device name in result file names (NVIDIA H100 80GB HBM3 -> h100)."""
     s = name.lower().replace("nvidia", "").strip()
     m = re.search(r"(h100|h200|a100|l40s|l4|a10g|rtx ?\d+|gh200|b200)", s)
     return (m.group(1) if m else re.sub(r"[^a-z0-9]+", "-", s).strip("-")).replace(" ", "")
@@ -527,7 +528,7 @@ def main(argv=None) -> int:
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     # without the main table the file must not replace the day's full run
-    path = outdir / f"kernels-{_slug(props.name)}-{date}{'-no-table' if args.no_rows else ''}.json"
+    path = outdir / f"kernels-{device_slug(props.name)}-{date}{'-no-table' if args.no_rows else ''}.json"
     path.write_text(json.dumps(res, indent=1))
     print()
     print_table(rows)

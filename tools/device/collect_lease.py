@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from fq.bench.kernels import _slug, write_tuning  # noqa: E402
+from fq.bench.kernels import device_slug, write_tuning  # noqa: E402
 from fq.kernels import TUNING_DIR, read_tuning  # noqa: E402
 
 
@@ -67,16 +67,17 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
         with tarfile.open(tgz) as tf:
             tf.extractall(work, filter="data")
         dev = device_name(work)
-        slug = _slug(dev)
+        slug = device_slug(dev)
         out.mkdir(parents=True, exist_ok=True)
 
-        def put(src: Path, name: str, json_commit: bool = False) -> None:
+        def put(src: Path, name: str, json_commit: bool = False) -> Path:
             dest = free_name(out / name)
             if json_commit:
                 _with_commit(src, dest, commit)
             else:
                 shutil.copyfile(src, dest)
             filed.append(dest)
+            return dest
 
         if (work / "tests.log").is_file():
             put(work / "tests.log", f"gpu-tests-{slug}-{date}.log")
@@ -90,12 +91,12 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             tdev, _ = read_tuning(table)  # a malformed table stops here, naming the entry
             if tdev != dev:
                 raise ValueError(f"{table}: made on {tdev!r}, but the lease ran on {dev!r}")
-            put(table, f"tuning-{slug}-{date}.json")
+            kept = put(table, f"tuning-{slug}-{date}.json")
             if ship_table:
                 doc = json.loads(table.read_text())
                 shipped = tuning_dir / f"{slug}.json"
                 merged = write_tuning(shipped, doc["configs"], dev, {"date": date, "commit": commit,
-                                                                    "from": filed[-1].name})
+                                                                    "from": kept.name})
                 read_tuning(shipped)
                 filed.append(shipped)
                 print(f"shipped {shipped} ({len(merged['configs'])} entries)")
