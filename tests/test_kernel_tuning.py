@@ -98,3 +98,15 @@ def test_write_tuning_merges_runs_and_refuses_another_device(tmp_path):
 def test_tune_out_needs_a_sweep(tmp_path):
     with pytest.raises(SystemExit):
         kb.main(["--tune-out", str(tmp_path / "t.json")])
+
+
+def test_output_mismatch_counts_every_differing_output():
+    import torch
+    ref = torch.tensor([[1.0, -0.0, 2.5]], dtype=torch.bfloat16)
+    assert kb.output_mismatch(ref.clone(), ref) is None
+    y = ref.clone()
+    y[0, 2] = 2.515625  # one bfloat16 ulp away
+    assert kb.output_mismatch(y, ref) == "1 of 3 outputs differ from fq.integer.integer_linear"
+    y[0, 0] = float("nan")
+    assert kb.output_mismatch(y, ref).startswith("2 of 3")
+    assert "expected (1, 3)" in kb.output_mismatch(ref.float(), ref)

@@ -172,15 +172,37 @@ def run_shapes(shapes, ms, bw, rate, pdl_ab=False, log=print):
     return rows
 
 
+def _linear_cfg(*args):
+    """fq::linear_cfg (one indirection, so a test can stand a wrong kernel in for a sweep)."""
+    return torch.ops.fq.linear_cfg(*args)
+
+
+def output_mismatch(y: torch.Tensor, ref: torch.Tensor) -> str | None:
+    """None where ``y`` equals ``ref`` element for element (as the GPU tests compare: torch.equal,
+    so -0 equals +0), else what differs (for a sweep record)."""
+    if y.shape != ref.shape or y.dtype != ref.dtype:
+        return f"output {tuple(y.shape)} {y.dtype}, expected {tuple(ref.shape)} {ref.dtype}"
+    bad = int((y != ref).sum())  # NaN != NaN counts too: the reference has none
+    return None if bad == 0 else f"{bad} of {y.numel()} outputs differ from fq.integer.integer_linear"
+
+
 def run_sweep(shapes, ms, log=print, skip_kinds=()):
     """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
-    ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run)."""
+    ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run).
+    Every configuration, and the automatic choice, is first run once on the first weight copy
+    and its output compared element for element with :func:`fq.integer.integer_linear` (eq.
+    integer, float32, rounded once to bfloat16): one that differs is recorded with ``err`` and not
+    timed, so the dispatch table can never take a wrong kernel for a fast one."""
+    from fq.integer import integer_linear
     from fq.quant import pack_int4
     out = []
     cc = torch.cuda.get_device_capability()
     for name, (K, N) in shapes.items():
         g = torch.Generator(device="cuda").manual_seed(99)
-        W4 = [pack_int4(torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g)) for _ in range(NCOPY)]
+        w4_codes = [torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g) for _ in range(NCOPY)]
+        W4 = [pack_int4(c) for c in w4_codes]
+        w4_first = w4_codes[0]
+        del w4_codes
         W8 = [torch.randint(-127, 128, (N, K), device="cuda", dtype=torch.int8, generator=g) for _ in range(NCOPY)]
         s = torch.rand(N, device="cuda", generator=g) + 0.1
         b = torch.randn(N, device="cuda", generator=g)
@@ -212,17 +234,33 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
+                ref = integer_linear(C, D, w4_first if bits == 4 else W8[0], s, b).to(torch.bfloat16)
+
+                def verify(run):
+                    """(None, None) where run(weights) gives the reference's bits, else (None, why)."""
+                    try:
+                        why = output_mismatch(run(Ws[0]), ref)
+                    except Exception as ex:  # noqa: BLE001 - recorded like a refused configuration
+                        torch.cuda.synchronize()
+                        return None, str(ex).splitlines()[0][:100]
+                    return (None, "wrong output: " + why) if why else (None, None)
+
                 for kind, p0, p1, p2, *rest in cfgs:
                     if kind == 7 and bits == 8:  # nothing to unpack: kind 3's kernel
                         continue
                     p3 = rest[0] if rest else 0
                     it = [0]
 
-                    def fn(kind=kind, p0=p0, p1=p1, p2=p2, p3=p3, C=C, D=D, Ws=Ws, bits=bits):
-                        it[0] = (it[0] + 1) % NCOPY
-                        return torch.ops.fq.linear_cfg(C, D, Ws[it[0]], s, b, bits, kind, p0, p1, p2, None, p3)
+                    def run(w, kind=kind, p0=p0, p1=p1, p2=p2, p3=p3, C=C, D=D, bits=bits):
+                        return _linear_cfg(C, D, w, s, b, bits, kind, p0, p1, p2, None, p3)
 
-                    t, err = _try(fn)
+                    def fn(run=run, Ws=Ws):
+                        it[0] = (it[0] + 1) % NCOPY
+                        return run(Ws[it[0]])
+
+                    t, err = verify(run)
+                    if err is None:
+                        t, err = _try(fn)
                     rec = {"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": kind, "p": [p0, p1, p2],
                            "us": t}
                     if p3:
@@ -238,15 +276,24 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                     it[0] = (it[0] + 1) % NCOPY
                     return auto(C, D, Ws[it[0]], s, b, None)
 
+                _, auto_err = verify(lambda w, C=C, D=D, auto=auto: auto(C, D, w, s, b, None))
                 t, _ = _try(fa)
                 best = min((r for r in out if r["shape"] == name and r["M"] == M and r["bits"] == bits and r["us"]),
                            key=lambda r: r["us"], default=None)
                 out.append({"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": "auto", "us": t})
+                if auto_err:  # the timing stays (the table needs it); the error is loud
+                    out[-1]["err"] = auto_err
+                    log(f"sweep {name} M={M} W{bits}: the AUTOMATIC kernel's {auto_err}")
                 log("sweeprec " + json.dumps(out[-1]))
+                wrong = [r for r in out if r["shape"] == name and r["M"] == M and r["bits"] == bits
+                         and str(r.get("err", "")).startswith("wrong output")]
+                if wrong:
+                    log(f"sweep {name} M={M} W{bits}: {len(wrong)} configurations gave wrong outputs, "
+                        f"first kind={wrong[0]['kind']} p={wrong[0]['p']} ({wrong[0]['err']})")
                 if best:
                     log(f"sweep {name:16s} M={M:5d} W{bits}: auto {t:8.2f} us, best {best['us']:8.2f} us "
                         f"kind={best['kind']} p={best['p']}" + (f" split={best['split']}" if best.get("split") else ""))
-        del W4, W8
+        del W4, W8, w4_first
         torch.cuda.empty_cache()
     return out
 

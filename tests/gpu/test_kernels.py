@@ -409,6 +409,32 @@ def test_dispatch_table_is_taken_and_changes_no_bit(rng, bits, tmp_path):
         kernels.install_tuning()
 
 
+def test_sweep_refuses_a_configuration_with_wrong_outputs(monkeypatch):
+    """The dispatch-table sweep checks every configuration's output against the integer reference
+    before timing it: a kernel that is fast but wrong (stood in here for the lean kind 9 by
+    flipping one output) is recorded with an error and no time, the others are timed, and the
+    table built from the sweep cannot take it."""
+    from fq.bench import kernels as kb
+    real = kb._linear_cfg
+
+    def wrong_kind9(*args):
+        y = real(*args)
+        if args[6] == 9:
+            y = y.clone()
+            y[0, 0] = -y[0, 0] if y[0, 0] != 0 else 1.0
+        return y
+
+    monkeypatch.setattr(kb, "_linear_cfg", wrong_kind9)
+    recs = kb.run_sweep({"t": (512, 256)}, [16], log=lambda *_: None)
+    nine = [r for r in recs if r["kind"] == 9]
+    one = [r for r in recs if r["kind"] == 1]
+    assert nine and all(r["us"] is None and r["err"].startswith("wrong output: 1 of") for r in nine), nine[:2]
+    assert one and all(r["us"] and "err" not in r for r in one), one[:2]
+    auto = [r for r in recs if r["kind"] == "auto"]
+    assert len(auto) == 2 and all(r["us"] and "err" not in r for r in auto)
+    assert all(e["kind"] != 9 for e in kb.tuning_from_sweep(recs, min_gain=-1.0))
+
+
 def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
     """q/k/v behind one SitePrologue, under torch.compile (CUDA graphs): one prologue kernel per
     call (fq.compile_passes merges the consumers' identical prologue calls), same outputs."""
