@@ -23,7 +23,11 @@ the H100 sweeps, except where a *measured dispatch table* names the configuratio
 ``python -m fq.bench kernels --sweep --tune-out FILE``), installed when the extension loads
 (``FQ_KERNEL_TUNING``: other files, separated by ``os.pathsep``, or ``off``). Every
 configuration computes the same integer sums and the same epilogue, so the table changes the
-speed only, never a bit of the output.
+speed only, never a bit of the output. Entries of bits 16 choose the W4A16 GEMV's configuration
+(``w4a16_linear``: nt, wr, split, lean); its float32 accumulation is summed in the order of the
+configuration's K slices and splits, so there an entry may move an output by float32 rounding of
+the sum (as the heuristic's device-dependent split already does), within the bf16 tolerance
+the GPU tests hold every configuration to.
 
 Weights are read in the documented checkpoint layout (``fq.quant.pack_int4``); there is no
 re-ordered copy, so :func:`prepare_weight` only moves a tensor to the device, contiguous.
@@ -88,7 +92,7 @@ def _register_fakes() -> None:
         return out_2d(x, w_packed.shape[0], x.dtype)
 
     @torch.library.register_fake("fq::w4a16_cfg")
-    def _w4a16_cfg(x, w_packed, w_scale, bias, nt, split):
+    def _w4a16_cfg(x, w_packed, w_scale, bias, nt, split, wr=0, lean=0):
         return out_2d(x, w_packed.shape[0], x.dtype)
 
 
@@ -131,7 +135,8 @@ def tuning_files() -> list[Path]:
 
 def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
     """(device name, rows) of one dispatch-table file; each row is (bits, M, K, N, kind, p0, p1,
-    p2, p3) with p3 the wgmma split (0: none). Raises KernelTuningError naming the file and the
+    p2, p3) with p3 the wgmma split (0: none); bits 16 (W4A16) rows are (16, M, K, N, 1 or 9,
+    nt, wr, split, 0). Raises KernelTuningError naming the file and the
     entry at fault."""
     path = Path(path)
     try:
@@ -149,8 +154,10 @@ def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
         ints = [e[f] for f in _TUNING_FIELDS[:5]] + (p if isinstance(p, list) else [None]) + [split]
         if len(ints) != 9 or not all(isinstance(v, int) and not isinstance(v, bool) for v in ints):
             raise KernelTuningError(f"{where}: bits, M, K, N, kind and split are integers, p a list of 3 integers")
-        if ints[0] not in (4, 8):
-            raise KernelTuningError(f"{where}: bits must be 4 or 8, got {ints[0]}")
+        if ints[0] not in (4, 8, 16):
+            raise KernelTuningError(f"{where}: bits must be 4, 8 or 16 (W4A16), got {ints[0]}")
+        if ints[0] == 16 and ints[4] not in (1, 9):
+            raise KernelTuningError(f"{where}: a W4A16 entry (bits 16) takes kind 1 or 9 (lean), got {ints[4]}")
         if min(ints[1:4]) <= 0:
             raise KernelTuningError(f"{where}: M, K and N must be positive")
         if not 1 <= ints[4] <= 9:

@@ -27,6 +27,8 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "gpu.txt").write_text(f"name, compute_cap, driver_version\n{device}, 9.0, 580.1\n")
     (work / "tests.log").write_text("200 passed in 30.1s\n")
     (work / "sweep-m41" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
+    (work / "sweep-w4a16").mkdir()
+    (work / "sweep-w4a16" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
     (work / "tuning.json").write_text(json.dumps({"device": table_device,
                                                   "configs": [_entry(m, base + m / 100) for m in entries]}))
     (work / "policy" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
@@ -42,7 +44,8 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
     filed = cl.collect(_lease(tmp_path), "f00dbee", "2026-12-18", out, ship_table=True, tuning_dir=tdir)
     names = sorted(p.name for p in filed if p.parent == out)
     assert names == ["gpu-tests-h100-2026-12-18.log", "policy-pi05-NVIDIA_H100-2026-12-18.json",
-                     "sweep-m41-h100-2026-12-18.json", "tuning-h100-2026-12-18.json"]
+                     "sweep-m41-h100-2026-12-18.json", "sweep-w4a16-h100-2026-12-18.json",
+                     "tuning-h100-2026-12-18.json"]
     assert json.loads((out / "sweep-m41-h100-2026-12-18.json").read_text())["commit"] == "f00dbee"
     # a file that names its commit keeps it
     assert json.loads((out / "policy-pi05-NVIDIA_H100-2026-12-18.json").read_text())["commit"] == "abc1234"

@@ -25,17 +25,20 @@ def test_read_tuning_returns_rows_in_the_extension_order(tmp_path):
     f = tmp_path / "t.json"
     f.write_text(json.dumps({"device": DEV, "configs": [
         {"bits": 4, "M": 41, "K": 1536, "N": 6144, "kind": 3, "p": [1, 2, 64], "split": 3},
-        {"bits": 8, "M": 50, "K": 2048, "N": 1024, "kind": 1, "p": [8, 4, 2]}]}))
+        {"bits": 8, "M": 50, "K": 2048, "N": 1024, "kind": 1, "p": [8, 4, 2]},
+        {"bits": 16, "M": 1, "K": 1024, "N": 113664, "kind": 9, "p": [1, 4, 1]}]}))
     dev, rows = kernels.read_tuning(f)
     assert dev == DEV
-    assert rows == [(4, 41, 1536, 6144, 3, 1, 2, 64, 3), (8, 50, 2048, 1024, 1, 8, 4, 2, 0)]
+    assert rows == [(4, 41, 1536, 6144, 3, 1, 2, 64, 3), (8, 50, 2048, 1024, 1, 8, 4, 2, 0),
+                    (16, 1, 1024, 113664, 9, 1, 4, 1, 0)]
 
 
 @pytest.mark.parametrize("doc, says", [
     ("{not json", "cannot read"),
     ({"configs": []}, "'device'"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1}]}, "configs[0]: needs the fields"),
-    ({"device": DEV, "configs": [{"bits": 5, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "bits must be 4 or 8"),
+    ({"device": DEV, "configs": [{"bits": 5, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "bits must be 4, 8 or 16"),
+    ({"device": DEV, "configs": [{"bits": 16, "M": 1, "K": 32, "N": 8, "kind": 3, "p": [1, 1, 64]}]}, "kind 1 or 9"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 0, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "positive"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 10, "p": [2, 1, 1]}]}, "kind 10"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1]}]}, "list of 3"),

@@ -291,9 +291,85 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                     log(f"sweep {name} M={M} W{bits}: {len(wrong)} configurations gave wrong outputs, "
                         f"first kind={wrong[0]['kind']} p={wrong[0]['p']} ({wrong[0]['err']})")
                 if best:
-                    log(f"sweep {name:16s} M={M:5d} W{bits}: auto {t:8.2f} us, best {best['us']:8.2f} us "
+                    log(f"sweep {name:16s} M={M:5d} W{bits}: auto {t or float('nan'):8.2f} us, best {best['us']:8.2f} us "
                         f"kind={best['kind']} p={best['p']}" + (f" split={best['split']}" if best.get("split") else ""))
         del W4, W8, w4_first
+        torch.cuda.empty_cache()
+    return out
+
+
+W4A16_CONFIGS = ((1, 1), (1, 2), (1, 4), (2, 1))  # (nt, wr) of the small-token W4A16 instances
+
+
+def run_sweep_w4a16(shapes=None, log=print):
+    """W4A16 configurations (nt, wr, split; generic and lean stage issue) of the modulation GEMVs
+    at their token counts <= 16 (``shapes``: (K, N, token counts) as :data:`W4A16_SHAPES`), in the
+    records of :func:`run_sweep` with ``bits`` 16 and kind 1 (generic) or 9 (lean). Float32
+    accumulation: each configuration is first checked against the float reference within bf16
+    rounding (the GPU tests' tolerance); one outside it is recorded with ``err``, not timed."""
+    from fq.quant import pack_int4
+    out = []
+    for K, N, ms in W4A16_SHAPES if shapes is None else shapes:
+        name = f"w4a16.{K}x{N}"
+        g = torch.Generator(device="cuda").manual_seed(7)
+        w_first = torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g)
+        W4 = [pack_int4(w_first)] + [pack_int4(torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8,
+                                                              generator=g)) for _ in range(NCOPY - 1)]
+        s = torch.rand(N, device="cuda", generator=g) * 1e-2 + 1e-3
+        b = torch.randn(N, device="cuda", generator=g)
+        for M in (m for m in ms if m <= 16):
+            X = torch.randn(M, K, device="cuda", dtype=torch.bfloat16, generator=g)
+            ref = X.double() @ (w_first.double() * s.double()[:, None]).T + b.double()
+            tol = ref.abs() * 2.0 ** -7 + 1e-3 * (float(ref.abs().max()) + 1) / 64
+
+            def verify(run):
+                try:
+                    err = (run(W4[0]).double() - ref).abs()
+                except Exception as ex:  # noqa: BLE001 - recorded like a refused configuration
+                    torch.cuda.synchronize()
+                    return str(ex).splitlines()[0][:100]
+                bad = int((err > tol).sum())
+                return None if bad == 0 else f"wrong output: {bad} of {err.numel()} outputs outside bf16 rounding"
+
+            cfgs = [(lean, nt, wr, split) for nt, wr in W4A16_CONFIGS if M > 8 or nt == 1
+                    for split in (1, 2, 4) if split <= (K + 127) // 128 for lean in (0, 1)]
+            for lean, nt, wr, split in cfgs:
+                it = [0]
+
+                def run(w, nt=nt, wr=wr, split=split, lean=lean, X=X):
+                    return torch.ops.fq.w4a16_cfg(X, w, s, b, nt, split, wr, lean)
+
+                def fn(run=run):
+                    it[0] = (it[0] + 1) % NCOPY
+                    return run(W4[it[0]])
+
+                err = verify(run)
+                t, err = (None, err) if err else _try(fn)
+                rec = {"shape": name, "M": M, "K": K, "N": N, "bits": 16, "kind": 9 if lean else 1,
+                       "p": [nt, wr, split], "us": t}
+                if err:
+                    rec["err"] = err
+                out.append(rec)
+                log("sweeprec " + json.dumps(rec))
+            it = [0]
+
+            def fa(X=X):
+                it[0] = (it[0] + 1) % NCOPY
+                return torch.ops.fq.w4a16_linear(X, W4[it[0]], s, b)
+
+            auto_err = verify(lambda w, X=X: torch.ops.fq.w4a16_linear(X, w, s, b))
+            t, _ = _try(fa)
+            out.append({"shape": name, "M": M, "K": K, "N": N, "bits": 16, "kind": "auto", "us": t})
+            if auto_err:
+                out[-1]["err"] = auto_err
+                log(f"sweep {name} M={M} W4A16: the AUTOMATIC kernel's {auto_err}")
+            log("sweeprec " + json.dumps(out[-1]))
+            best = min((r for r in out if r["shape"] == name and r["M"] == M and r["kind"] != "auto" and r["us"]),
+                       key=lambda r: r["us"], default=None)
+            if best:
+                log(f"sweep {name:16s} M={M:5d} W4A16: auto {t or float('nan'):8.2f} us, best {best['us']:8.2f} us "
+                    f"kind={best['kind']} p={best['p']}")
+        del W4, w_first
         torch.cuda.empty_cache()
     return out
 
@@ -517,6 +593,8 @@ def main(argv=None) -> int:
     ap.add_argument("--shapes", default="", help="comma-separated shape names, or KxN for any other shape")
     ap.add_argument("--ms", default=",".join(map(str, MS)), help="token counts M")
     ap.add_argument("--sweep", action="store_true", help="also time explicit kernel configurations")
+    ap.add_argument("--sweep-w4a16", action="store_true", help="also time the W4A16 configurations of the "
+                    "modulation GEMVs (W4A16_SHAPES, token counts <= 16)")
     ap.add_argument("--pdl-ab", action="store_true", help="also time W4A4/W8A8 with programmatic dependent launch off")
     ap.add_argument("--no-w4a16", action="store_true")
     ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out")
@@ -528,8 +606,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tune-out", default="", help="with --sweep: merge the configurations that beat the heuristic "
                     "dispatch into this dispatch-table file (implies --no-tuning)")
     args = ap.parse_args(argv)
-    if args.tune_out and not args.sweep:
-        ap.error("--tune-out needs --sweep")
+    if args.tune_out and not (args.sweep or args.sweep_w4a16):
+        ap.error("--tune-out needs --sweep or --sweep-w4a16")
     # read first: a bad file fails before any GPU time is spent
     policy_sets = policy_gemm_shapes(args.policy_shapes.split(",")) if args.policy_shapes else {}
     shapes = select_shapes(args.shapes)
@@ -552,8 +630,12 @@ def main(argv=None) -> int:
     rows = [] if args.no_rows else run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
     skip = {int(k) for k in args.skip_kinds.split(",") if k.strip()}
     sweep = []
-    for name, kn in shapes.items() if args.sweep else ():
-        part = run_sweep({name: kn}, ms, skip_kinds=skip)
+    parts = [(name, lambda kn=kn, name=name: run_sweep({name: kn}, ms, skip_kinds=skip))
+             for name, kn in (shapes.items() if args.sweep else ())]
+    parts += [(f"w4a16.{K}x{N}", lambda sh=sh: run_sweep_w4a16([sh]))
+              for sh in (W4A16_SHAPES if args.sweep_w4a16 else ()) for K, N, _ in [sh]]
+    for name, sweep_one in parts:
+        part = sweep_one()
         sweep += part
         if args.tune_out:  # after every shape: a run the lease cuts short keeps its entries
             entries = tuning_from_sweep(part)

@@ -45,7 +45,7 @@ struct GemmArgs {
 //   nt: 8-token tiles per CTA (1 [W4A16 only], 2, 4, 8); wr: 16-row weight tiles per CTA (1, 2, 4;
 //   the 8 warps split K into 8 / wr slices); split: CTAs along K (> 1 needs a workspace of
 //   skinny_workspace_words() int32 and a zeroed ticket counter per tile, skinny_tiles()).
-// lean: the stage loads issued from per-thread pointers computed once (kind 9; integer modes)
+// lean: the stage loads issued from per-thread pointers computed once (kind 9; W4A16 through w4a16_cfg)
 struct SkinnyCfg { int nt, wr, split, stages, lean; };
 size_t skinny_workspace_words(int M, int N, SkinnyCfg c);
 size_t skinny_tiles(int M, int N, SkinnyCfg c);

@@ -178,6 +178,7 @@ bool auto_takes_wgmma(int64_t M, int64_t N, int64_t K, int wbits) {
 // The measured dispatch table (fq/kernel_tuning/*.json, installed by fq/kernels.py at load):
 // for an exact (device name, weight bits, M, K, N) the configuration a sweep found fastest on that
 // device; kind 0 takes it before the heuristics above. Rows: bits, M, K, N, kind, p0, p1, p2, p3.
+// bits 16 is the W4A16 GEMV (fq::w4a16_linear): kind 1 or 9 (lean), p = (nt, wr, split).
 using TunedKey = std::tuple<std::string, int64_t, int64_t, int64_t, int64_t>;
 using TunedCfg = std::array<int64_t, 5>;
 std::mutex g_tuned_mu;
@@ -194,7 +195,10 @@ int64_t set_tuning(std::string device, at::IntArrayRef rows) {
   for (auto it = t.begin(); it != t.end();) it = std::get<0>(it->first) == device ? t.erase(it) : std::next(it);
   for (size_t i = 0; i < rows.size(); i += 9) {
     const int64_t* r = &rows[i];
-    TORCH_CHECK(r[0] == 4 || r[0] == 8, "fq::set_tuning: row ", i / 9, ": bits must be 4 or 8, got ", r[0]);
+    TORCH_CHECK(r[0] == 4 || r[0] == 8 || r[0] == 16, "fq::set_tuning: row ", i / 9,
+                ": bits must be 4, 8 or 16 (W4A16), got ", r[0]);
+    TORCH_CHECK(r[0] != 16 || r[4] == 1 || r[4] == 9, "fq::set_tuning: row ", i / 9,
+                ": a W4A16 entry takes kind 1 or 9, got ", r[4]);
     TORCH_CHECK(r[1] > 0 && r[2] > 0 && r[3] > 0, "fq::set_tuning: row ", i / 9, ": M, K, N must be positive");
     TORCH_CHECK(r[4] >= 1 && r[4] <= 9, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
     t[TunedKey{device, r[0], r[1], r[2], r[3]}] = TunedCfg{r[4], r[5], r[6], r[7], r[8]};
@@ -394,8 +398,9 @@ Tensor linear_cfg(const Tensor& codes, const Tensor& delta, const Tensor& w, con
 }
 
 // ---------------------------------------------------------------------------------------------
+// nt, split, wr: 0 takes the heuristic's value; lean: the lean stage issue (like kind 9).
 Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_in, const c10::optional<Tensor>& bias_in,
-                  int64_t nt, int64_t split) {
+                  int64_t nt, int64_t split, int64_t wr, int64_t lean) {
   TORCH_CHECK(x_in.is_cuda() && x_in.dim() == 2, "fq::w4a16_linear: x must be a 2-D CUDA tensor [M, K]");
   TORCH_CHECK(x_in.scalar_type() == at::kBFloat16 || x_in.scalar_type() == at::kHalf,
               "fq::w4a16_linear: x must be bfloat16 or float16, got ", x_in.scalar_type());
@@ -435,8 +440,14 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   a.N = static_cast<int>(N);
   a.K = static_cast<int>(Kp);
   fqk::SkinnyCfg c = skinny_auto(M, N, Kp, device_sms(x), 16);
+  TunedCfg tc{};
+  if (nt == 0 && split == 0 && wr == 0 && lean == 0 && tuned_config(x, 16, M, K, N, &tc)) {
+    lean = tc[0] == 9; nt = tc[1]; wr = tc[2]; split = tc[3];  // rows: kind, nt, wr, split
+  }
   if (nt > 0) c.nt = static_cast<int>(nt);
   if (split > 0) c.split = static_cast<int>(split);
+  if (wr > 0) c.wr = static_cast<int>(wr);
+  c.lean = lean != 0 ? 1 : 0;
   auto stream = at::cuda::getCurrentCUDAStream();
   const bool pdl = use_pdl(x);
   run_skinny(x, a.M, a.N, c, [&](fqk::SkinnyCfg cc, int* ws, int* ctr) {
@@ -445,11 +456,11 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   return out;
 }
 Tensor w4a16_linear(const Tensor& x, const Tensor& w, const Tensor& w_scale, const c10::optional<Tensor>& bias) {
-  return w4a16_impl(x, w, w_scale, bias, 0, 0);
+  return w4a16_impl(x, w, w_scale, bias, 0, 0, 0, 0);
 }
 Tensor w4a16_cfg(const Tensor& x, const Tensor& w, const Tensor& w_scale, const c10::optional<Tensor>& bias, int64_t nt,
-                 int64_t split) {
-  return w4a16_impl(x, w, w_scale, bias, nt, split);
+                 int64_t split, int64_t wr, int64_t lean) {
+  return w4a16_impl(x, w, w_scale, bias, nt, split, wr, lean);
 }
 
 std::string build_info() {
@@ -468,7 +479,8 @@ TORCH_LIBRARY(fq, m) {
   m.def("w4a16_linear(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias) -> Tensor");
   m.def("linear_cfg(Tensor codes, Tensor delta, Tensor w, Tensor w_scale, Tensor? bias, int wbits, int kind, "
         "int p0, int p1, int p2, ScalarType? out_dtype=None, int p3=0) -> Tensor");
-  m.def("w4a16_cfg(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias, int nt, int split) -> Tensor");
+  m.def("w4a16_cfg(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias, int nt, int split, int wr=0, "
+        "int lean=0) -> Tensor");
   m.def("build_info() -> str", &build_info);
   m.def("set_tuning(str device, int[] rows) -> int", &set_tuning);
 }

@@ -275,12 +275,55 @@ FQ_DEV void mma_chunk_s8_ldsm(int (&acc)[NT][4], uint32_t a_lane, uint32_t b_lan
   }
 }
 
+// One 128-channel chunk of W4A16: INT4 weight rows g, g + 8 (16 bytes of this thread at `Aw`, row
+// g + 8 at Aw + 8 astride) against the NT token tiles of bf16/fp16 activations (this thread's 64
+// bytes of token g of tile 0 at `Bx`, tile j at + 8 j bstride), with the k-slot assignment of the
+// header comment; fp32 accumulation.
+template <typename T16, int NT>
+FQ_DEV void mma_chunk_w4a16(float (&acc)[NT][4], uint32_t Aw, uint32_t Bx, int astride, int bstride) {
+  uint32_t a[8][4];
+  {
+    const uint4 wg = lds128(Aw);
+    const uint4 wh = lds128(Aw + 8 * astride);
+    const uint32_t ug[4] = {wg.x, wg.y, wg.z, wg.w};
+    const uint32_t uh[4] = {wh.x, wh.y, wh.z, wh.w};
+#pragma unroll
+    for (int w = 0; w < 4; ++w)
+#pragma unroll
+      for (int h = 0; h < 2; ++h) {
+        const int s = 2 * w + h;
+        a[s][0] = int4pair_to_f16x2<T16>(ug[w] >> (4 * (2 * h)));
+        a[s][1] = int4pair_to_f16x2<T16>(uh[w] >> (4 * (2 * h)));
+        a[s][2] = int4pair_to_f16x2<T16>(ug[w] >> (4 * (2 * h + 1)));
+        a[s][3] = int4pair_to_f16x2<T16>(uh[w] >> (4 * (2 * h + 1)));
+      }
+  }
+#pragma unroll
+  for (int j = 0; j < NT; ++j) {
+    const uint32_t bb = Bx + j * 8 * bstride;
+    uint32_t q[16];
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const uint4 v = lds128(bb + 16 * i);
+      q[4 * i] = v.x; q[4 * i + 1] = v.y; q[4 * i + 2] = v.z; q[4 * i + 3] = v.w;
+    }
+#pragma unroll
+    for (int w = 0; w < 4; ++w)
+#pragma unroll
+      for (int h = 0; h < 2; ++h) {
+        const int s = 2 * w + h;
+        const uint32_t b0 = __byte_perm(q[4 * w + h], q[4 * w + 2 + h], 0x5410);
+        const uint32_t b1 = __byte_perm(q[4 * w + h], q[4 * w + 2 + h], 0x7632);
+        mma_16816<T16>(acc[j], a[s][0], a[s][1], a[s][2], a[s][3], b0, b1);
+      }
+  }
+}
+
 template <int MODE, typename T16, int NT, int RT, bool LEAN>
 __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int split, int* __restrict__ ws,
                                                              int* __restrict__ ctr) {
   using C = Tr<MODE, NT, RT>;
   using Acc = typename std::conditional<MODE == W4A16, float, int>::type;
-  static_assert(!LEAN || MODE != W4A16, "the lean stage issue is written for the integer modes");
   constexpr int STAGES = C::STAGES;
   constexpr int KS = C::KS;
   extern __shared__ __align__(16) uint8_t smem[];
@@ -351,6 +394,9 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     if constexpr (MODE == W8A8) {  // ldmatrix rows (mma_chunk_s8_ldsm)
       a_off = ks * C::A_SLICE + (rt * 16 + (lane & 7) + 8 * ((lane >> 3) & 1)) * C::ASTRIDE + 16 * (lane >> 4);
       b_off = C::A_BYTES + ks * C::B_SLICE + (lane & 7) * C::BSTRIDE + 16 * (lane >> 3);
+    } else if constexpr (MODE == W4A16) {  // 64 bytes (32 channels) of one token per thread
+      a_off = ks * C::A_SLICE + (rt * 16 + gq) * C::ASTRIDE + tq * 16;
+      b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 64;
     } else {
       a_off = ks * C::A_SLICE + (rt * 16 + gq) * C::ASTRIDE + tq * 16;
       b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 32;
@@ -368,6 +414,7 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
       cp_async_commit();
       if (it * KS + ks < nchunks) {  // warp-uniform: this slice has a chunk in this stage
         if constexpr (MODE == W8A8) mma_chunk_s8_ldsm<NT>(acc, cur + a_off, cur + b_off, C::BSTRIDE);
+        else if constexpr (MODE == W4A16) mma_chunk_w4a16<T16, NT>(acc, cur + a_off, cur + b_off, C::ASTRIDE, C::BSTRIDE);
         else mma_chunk_int<MODE, NT>(acc, cur + a_off, cur + b_off, 0, 0, 0, C::ASTRIDE, C::BSTRIDE);
       }
       cur = cur == last ? sbase : cur + C::STAGE_BYTES;
@@ -405,42 +452,8 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     const int row = rt * 16 + gq;
 
     if constexpr (MODE == W4A16) {
-      uint32_t a[8][4];
-      {
-        const uint4 wg = lds128(As + row * C::ASTRIDE + tq * 16);
-        const uint4 wh = lds128(As + (row + 8) * C::ASTRIDE + tq * 16);
-        const uint32_t ug[4] = {wg.x, wg.y, wg.z, wg.w};
-        const uint32_t uh[4] = {wh.x, wh.y, wh.z, wh.w};
-#pragma unroll
-        for (int w = 0; w < 4; ++w)
-#pragma unroll
-          for (int h = 0; h < 2; ++h) {
-            const int s = 2 * w + h;
-            a[s][0] = int4pair_to_f16x2<T16>(ug[w] >> (4 * (2 * h)));
-            a[s][1] = int4pair_to_f16x2<T16>(uh[w] >> (4 * (2 * h)));
-            a[s][2] = int4pair_to_f16x2<T16>(ug[w] >> (4 * (2 * h + 1)));
-            a[s][3] = int4pair_to_f16x2<T16>(uh[w] >> (4 * (2 * h + 1)));
-          }
-      }
-#pragma unroll
-      for (int j = 0; j < NT; ++j) {
-        const uint32_t bb = Bs + (j * 8 + gq) * C::BSTRIDE + tq * 64;
-        uint32_t q[16];
-#pragma unroll
-        for (int i = 0; i < 4; ++i) {
-          const uint4 v = lds128(bb + 16 * i);
-          q[4 * i] = v.x; q[4 * i + 1] = v.y; q[4 * i + 2] = v.z; q[4 * i + 3] = v.w;
-        }
-#pragma unroll
-        for (int w = 0; w < 4; ++w)
-#pragma unroll
-          for (int h = 0; h < 2; ++h) {
-            const int s = 2 * w + h;
-            const uint32_t b0 = __byte_perm(q[4 * w + h], q[4 * w + 2 + h], 0x5410);
-            const uint32_t b1 = __byte_perm(q[4 * w + h], q[4 * w + 2 + h], 0x7632);
-            mma_16816<T16>(acc[j], a[s][0], a[s][1], a[s][2], a[s][3], b0, b1);
-          }
-      }
+      mma_chunk_w4a16<T16, NT>(acc, As + row * C::ASTRIDE + tq * 16, Bs + gq * C::BSTRIDE + tq * 64, C::ASTRIDE,
+                               C::BSTRIDE);
     } else {
       mma_chunk_int<MODE, NT>(acc, As, Bs, row, gq, tq, C::ASTRIDE, C::BSTRIDE);
     }
@@ -671,8 +684,9 @@ cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStre
 
 // Instantiated (nt, wr) pairs (compile time matters for the all-architecture CI build):
 //   integer modes: (2,1) (2,2) (2,4) (4,1) (4,2) (4,4) (6,2) (6,4) (8,2) (8,4);
-//   W4A16: (1,1) (2,1) (4,2) (8,4);
-//   lean stage issue (c.lean, kind 9): the integer pairs, INT4 through the s8 MMA and INT8.
+//   W4A16: (1,1) (1,2) (1,4) (2,1) (4,2) (8,4);
+//   lean stage issue (c.lean, kind 9): the integer pairs, INT4 through the s8 MMA and INT8; W4A16
+//   (1,1) (1,2) (1,4) (2,1) (the modulation GEMVs: M <= 16).
 // nt = 6 (48-token groups) is for 33-48 tokens (GR00T's DiT runs 41): a quarter less MMA work and
 // activation bytes per stage than nt = 8, so a third ring stage fits; explicit only (linear_cfg,
 // the sweep) until a sweep shows where it wins.
@@ -683,12 +697,24 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
   if (c.split > (g.K + BK - 1) / BK) return cudaErrorInvalidValue;
   const int key = c.nt * 10 + c.wr;
   if constexpr (MODE == W4A16) {
-    switch (key) {
-      case 11: return launch_t<MODE, T16, 1, 1>(g, c, ws, ctr, st, pdl);
-      case 21: return launch_t<MODE, T16, 2, 1>(g, c, ws, ctr, st, pdl);
-      case 42: return launch_t<MODE, T16, 4, 2>(g, c, ws, ctr, st, pdl);
-      case 84: return launch_t<MODE, T16, 8, 4>(g, c, ws, ctr, st, pdl);
-      default: break;
+    if (c.lean) {
+      switch (key) {
+        case 11: return launch_t<MODE, T16, 1, 1, true>(g, c, ws, ctr, st, pdl);
+        case 12: return launch_t<MODE, T16, 1, 2, true>(g, c, ws, ctr, st, pdl);
+        case 14: return launch_t<MODE, T16, 1, 4, true>(g, c, ws, ctr, st, pdl);
+        case 21: return launch_t<MODE, T16, 2, 1, true>(g, c, ws, ctr, st, pdl);
+        default: break;
+      }
+    } else {
+      switch (key) {
+        case 11: return launch_t<MODE, T16, 1, 1>(g, c, ws, ctr, st, pdl);
+        case 12: return launch_t<MODE, T16, 1, 2>(g, c, ws, ctr, st, pdl);
+        case 14: return launch_t<MODE, T16, 1, 4>(g, c, ws, ctr, st, pdl);
+        case 21: return launch_t<MODE, T16, 2, 1>(g, c, ws, ctr, st, pdl);
+        case 42: return launch_t<MODE, T16, 4, 2>(g, c, ws, ctr, st, pdl);
+        case 84: return launch_t<MODE, T16, 8, 4>(g, c, ws, ctr, st, pdl);
+        default: break;
+      }
     }
   } else if (c.lean) {
     if constexpr (MODE == W4A4_S8 || MODE == W8A8) {

@@ -56,5 +56,6 @@ for bits in (4, 8):
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)
+torch.ops.fq.w4a16_cfg(x[:3], w4, torch.rand(N, device=dev), None, 1, 2, 4, 1)  # lean, 64-row CTAs
 torch.cuda.synchronize()
 print(f"sanitize_kernels: ok (kinds {sorted(kinds)})")

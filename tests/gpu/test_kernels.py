@@ -308,6 +308,28 @@ def test_w4a16(rng, dtype, m, k, n, nt, split):
     assert bool((err <= tol).all()), f"max err {float(err.max())} (ref scale {float(ref.abs().max())})"
 
 
+@pytest.mark.parametrize("m,k,n,split", [(1, 1024, 3072, 1), (5, 1056, 200, 3), (16, 1536, 1000, 2), (1, 4096, 520, 4)])
+def test_w4a16_configurations_and_lean_issue(rng, m, k, n, split):
+    """Every W4A16 configuration of the modulation GEMVs (nt, wr) in {(1,1) (1,2) (1,4) (2,1)},
+    with and without the lean stage issue: within bf16 rounding of the float reference, and the
+    lean kernel bit-identical to the generic one of the same configuration (same chunk function,
+    same stage and reduction order), on K tails, N off the row tile and split-K."""
+    x = torch.randn(m, k, generator=rng).to(torch.bfloat16)
+    w = torch.randint(-7, 8, (n, k), generator=rng, dtype=torch.int8)
+    s = torch.rand(n, generator=rng) * 1e-2 + 1e-3
+    b = torch.randn(n, generator=rng)
+    args = [t.to(DEV) for t in (x, pack_int4(w), s, b)]
+    ref = _w4a16_ref(x, w, s, b)
+    tol = ref.abs() * 2.0 ** -7 + 1e-3 * (ref.abs().max() + 1) / 64
+    for nt, wr in ((1, 1), (1, 2), (1, 4), (2, 1)):
+        sp = min(split, (k + 127) // 128)
+        y = torch.ops.fq.w4a16_cfg(*args, nt, sp, wr, 0)
+        y_lean = torch.ops.fq.w4a16_cfg(*args, nt, sp, wr, 1)
+        err = (y.cpu().float() - ref).abs()
+        assert bool((err <= tol).all()), f"nt={nt} wr={wr}: max err {float(err.max())}"
+        assert torch.equal(y_lean, y), f"nt={nt} wr={wr}: lean differs at {int((y_lean != y).sum())} outputs"
+
+
 def test_cuda_graph_and_compile(rng):
     m, k, n = 32, 2048, 1024
     x = _rand_x(rng, m, k, torch.bfloat16).to(DEV)
@@ -405,6 +427,31 @@ def test_dispatch_table_is_taken_and_changes_no_bit(rng, bits, tmp_path):
         kernels.install_tuning([])
         y3, names3 = _kernel_names(lambda: op(*args, out_dtype=torch.float32))
         assert torch.equal(y3, y) and not any("wgmma" in nm for nm in names3), names3
+    finally:
+        kernels.install_tuning()
+
+
+def test_dispatch_table_w4a16_entry_is_taken(rng, tmp_path):
+    """A bits-16 entry of the dispatch table sends fq::w4a16_linear at exactly its (M, K, N) to the
+    named W4A16 configuration (here the lean 64-row one): the same output bits as that
+    configuration called explicitly, and the heuristic's kernel again once the table is cleared."""
+    import json
+    m, k, n = 1, 1024, 3072
+    x = torch.randn(m, k, generator=rng).to(torch.bfloat16).to(DEV)
+    wq = pack_int4(torch.randint(-7, 8, (n, k), generator=rng, dtype=torch.int8)).to(DEV)
+    s, b = (torch.rand(n, generator=rng) * 1e-2 + 1e-3).to(DEV), torch.randn(n, generator=rng).to(DEV)
+    table = tmp_path / "t.json"
+    table.write_text(json.dumps({"device": torch.cuda.get_device_name(), "configs": [
+        {"bits": 16, "M": m, "K": k, "N": n, "kind": 9, "p": [1, 4, 1]}]}))
+    want = torch.ops.fq.w4a16_cfg(x, wq, s, b, 1, 1, 4, 1)
+    try:
+        assert kernels.install_tuning([table]) == {torch.cuda.get_device_name(): 1}
+        y, names = _kernel_names(lambda: kernels.w4a16_linear(x, wq, s, b))
+        assert torch.equal(y, want)
+        assert any("skinny_kernel<3" in nm and ", 1, 4, true>" in nm for nm in names), names
+        kernels.install_tuning([])
+        _, names2 = _kernel_names(lambda: kernels.w4a16_linear(x, wq, s, b))
+        assert not any(", 1, 4, true>" in nm for nm in names2), names2
     finally:
         kernels.install_tuning()
 

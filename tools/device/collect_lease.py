@@ -4,7 +4,7 @@
 
 Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself
 does not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log, each
-sweep's JSON sweep-m<M>-<device>-<date>.json, the dispatch table tuning-<device>-<date>.json,
+sweep's JSON sweep-m<M>-<device>-<date>.json (the W4A16 one sweep-w4a16-...), the dispatch table tuning-<device>-<date>.json,
 the kernel and policy benchmark JSONs keep their own names. A name already taken gets a letter
 (b, c, ...), so nothing recorded before is overwritten. --ship-table also installs the table as
 fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a
@@ -81,11 +81,11 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
 
         if (work / "tests.log").is_file():
             put(work / "tests.log", f"gpu-tests-{slug}-{date}.log")
-        for d in sorted(work.glob("sweep-m*")):
-            m = re.fullmatch(r"sweep-m(\d+)", d.name)
+        for d in sorted(work.glob("sweep-*")):
+            m = re.fullmatch(r"sweep-(m\d+|w4a16)", d.name)
             if m and d.is_dir():
                 for j in sorted(d.glob("*.json")):
-                    put(j, f"sweep-m{m.group(1)}-{slug}-{date}.json", json_commit=True)
+                    put(j, f"sweep-{m.group(1)}-{slug}-{date}.json", json_commit=True)
         table = work / "tuning.json"
         if table.is_file():
             tdev, _ = read_tuning(table)  # a malformed table stops here, naming the entry

@@ -3,8 +3,8 @@
 # (tools/device/fetch_wheels.sh) and a build (kernels/build.sh --arch sm_90) carried:
 #   FQ_COMMIT=<hash> tools/device/lease.sh [SECONDS]       (default 560)
 # 1. the smoke run and the GPU tests (kernels/tools/device_session.sh test);
-# 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 41 and 50 first
-#    (tools/device/tune_dispatch.sh -> tuning.json);
+# 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 41 and 50 first, then
+#    the W4A16 modulation GEMVs (tools/device/tune_dispatch.sh -> tuning.json);
 # 3. with the time left, the policies' compiled BF16 and FQ W4A4 arms, run with that table
 #    (tools/device/policy_bench.sh; POLICIES, default "groot_n17 pi05").
 # 4. (PARTS with "bench") the kernel benchmark's main table with that table installed.
@@ -39,6 +39,8 @@ ms="${SWEEP_MS:-41 50}"
 part=$(( $(left) / (3 * $(wc -w <<<"$ms")) )); [[ $part -gt 80 ]] && part=80
 if [[ "$parts" == *" sweep "* && $part -ge 30 ]]; then
   OUT="$WORK" SKIP_KINDS="$(cat "$WORK/skip_kinds" 2>/dev/null)" PART_S=$part MS="$ms" tools/device/tune_dispatch.sh "$table"
+  # the W4A16 modulation GEMVs (a few seconds of configurations) where the policies keep time enough
+  [[ $(left) -ge 200 ]] && OUT="$WORK" PART_S=40 MS=w4a16 tools/device/tune_dispatch.sh "$table"
 fi
 echo "sweeps done at $(( $(date +%s) - t0 ))s"
 [[ -s "$table" ]] && export FQ_KERNEL_TUNING="$table"

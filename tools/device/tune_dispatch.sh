@@ -7,7 +7,8 @@
 # heuristic dispatch into TABLE.json (python -m fq.bench kernels --sweep --tune-out; the
 # per-record log lines keep what a cut-short run measured). Logs go to $OUT; SKIP_KINDS (kinds
 # the smoke run saw fault), PART_S (seconds per sweep, default 120) and MS (the token counts to
-# sweep, default "41 50 167 712") may be set. The table is rewritten after every shape.
+# sweep, default "41 50 167 712"; the word w4a16 adds the W4A16 modulation GEMVs at 1-8 tokens)
+# may be set. The table is rewritten after every shape.
 set -uo pipefail
 table="${1:?usage: tools/device/tune_dispatch.sh TABLE.json}"
 OUT="${OUT:-/tmp/fq_out}"
@@ -28,3 +29,10 @@ for s in "${sweeps[@]}"; do
   echo "sweep M=$m rc=$? $(( $(date +%s) - t0 ))s"
   grep '^sweep \|^tuned\|^dispatch table' "$OUT/sweep-m$m.log"
 done
+if [[ " ${MS:-} " == *" w4a16 "* ]]; then
+  t0=$(date +%s)
+  timeout "${PART_S:-120}" python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep-w4a16 --tune-out "$table" \
+    --out "$OUT/sweep-w4a16" > "$OUT/sweep-w4a16.log" 2>&1
+  echo "sweep W4A16 rc=$? $(( $(date +%s) - t0 ))s"
+  grep '^sweep \|^tuned\|^dispatch table' "$OUT/sweep-w4a16.log"
+fi
