@@ -353,3 +353,26 @@ def test_each_arm_frees_the_previous_arms_policy_before_it_loads(monkeypatch):
                  iterations=1, out_dir=None, compile_mode="default", compile_backend="eager", profile_calls=0)
     assert all("error" not in r for r in res["arms"].values())
     assert alive_at_load == [0, 0, 0], alive_at_load
+
+
+def test_gpu_timeline_counts_overlaps_once_and_finds_the_idle_gaps():
+    """Busy time is the union of the kernel intervals (checked against a microsecond grid drawn
+    from the same random intervals), idle time the span minus busy, gaps largest first."""
+    from fq.bench.policy import gpu_timeline
+    g = torch.Generator().manual_seed(5)
+    starts = torch.randint(0, 5000, (200,), generator=g).tolist()
+    lens = torch.randint(0, 40, (200,), generator=g).tolist()
+    iv = [(a + 1000, a + 1000 + n) for a, n in zip(starts, lens)]
+    grid = torch.zeros(8000, dtype=torch.bool)
+    for a, b in iv:
+        grid[a:b] = True
+    t = gpu_timeline(iv)
+    span = max(b for _, b in iv) - min(a for a, _ in iv)
+    assert t["busy_ms"] == pytest.approx(int(grid.sum()) / 1e3)
+    assert t["span_ms"] == pytest.approx(span / 1e3)
+    assert t["idle_ms"] == pytest.approx((span - int(grid.sum())) / 1e3)
+    hand = gpu_timeline([(10, 20), (15, 30), (130, 140), (40, 50)])
+    assert hand["busy_ms"] == pytest.approx(0.040) and hand["idle_ms"] == pytest.approx(0.090)
+    assert hand["gaps"] == 2 and [x["ms"] for x in hand["top_gaps"]] == pytest.approx([0.080, 0.010])
+    assert hand["top_gaps"][0]["at_ms"] == pytest.approx(0.040)
+    assert gpu_timeline([])["busy_ms"] == 0.0

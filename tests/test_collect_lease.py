@@ -31,6 +31,8 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "sweep-w4a16" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
     (work / "tuning.json").write_text(json.dumps({"device": table_device,
                                                   "configs": [_entry(m, base + m / 100) for m in entries]}))
+    (work / "policy" / "policy-pi05.log").write_text("pi05 rc=0\n")
+    (work / "policy" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
     (work / "policy" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
         json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234"}))
     tgz = tmp_path / name
@@ -44,8 +46,9 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
     filed = cl.collect(_lease(tmp_path), "f00dbee", "2026-12-18", out, ship_table=True, tuning_dir=tdir)
     names = sorted(p.name for p in filed if p.parent == out)
     assert names == ["gpu-tests-h100-2026-12-18.log", "policy-pi05-NVIDIA_H100-2026-12-18.json",
+                     "policy-pi05-h100-2026-12-18.log",
                      "sweep-m41-h100-2026-12-18.json", "sweep-w4a16-h100-2026-12-18.json",
-                     "tuning-h100-2026-12-18.json"]
+                     "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json"]
     assert json.loads((out / "sweep-m41-h100-2026-12-18.json").read_text())["commit"] == "f00dbee"
     # a file that names its commit keeps it
     assert json.loads((out / "policy-pi05-NVIDIA_H100-2026-12-18.json").read_text())["commit"] == "abc1234"

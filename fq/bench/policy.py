@@ -231,18 +231,56 @@ def summarize_kernels(kernels, calls: int = 1, top_n: int = 15) -> dict:
             "top": [{"name": n, "launches": k / calls, "ms": t} for n, (k, t) in top]}
 
 
-def profile_kernels(fn, device: torch.device) -> dict:
+def gpu_timeline(intervals, top_n: int = 5) -> dict:
+    """Busy and idle time of the GPU from its kernels' (start, end) intervals (us, any order):
+    the span from the first start to the last end, the time some kernel ran (overlaps counted
+    once), the idle rest, and the ``top_n`` longest idle gaps (ms, and where in the span they
+    begin). Idle time inside one observation-to-action call is time the GPU waited for the CPU
+    (launches, graph replays, eager code between compiled targets)."""
+    iv = sorted((float(a), float(b)) for a, b in intervals if b >= a)
+    if not iv:
+        return {"span_ms": 0.0, "busy_ms": 0.0, "idle_ms": 0.0, "gaps": []}
+    busy, gaps = 0.0, []
+    cur_a, cur_b = iv[0]
+    for a, b in iv[1:]:
+        if a > cur_b:
+            busy += cur_b - cur_a
+            gaps.append((a - cur_b, cur_b))
+            cur_a, cur_b = a, b
+        else:
+            cur_b = max(cur_b, b)
+    busy += cur_b - cur_a
+    span = max(b for _, b in iv) - iv[0][0]
+    top = sorted(gaps, reverse=True)[:top_n]
+    return {"span_ms": span / 1e3, "busy_ms": busy / 1e3, "idle_ms": (span - busy) / 1e3, "gaps": len(gaps),
+            "top_gaps": [{"ms": g / 1e3, "at_ms": (t - iv[0][0]) / 1e3} for g, t in top]}
+
+
+def profile_kernels(fn, device: torch.device, trace: Path | None = None) -> dict:
     """One call under torch.profiler: CUDA kernel time by :func:`kernel_category` (memcpy and
-    memset count as other)."""
+    memset count as other), and the GPU's busy and idle time over the call (:func:`gpu_timeline`).
+    ``trace``: also write the profiler's Chrome trace there (gzip), for a timeline viewer."""
     from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
         fn()
         torch.cuda.synchronize(device)
-    kernels = [(e.name, e.time_range.elapsed_us()) for e in prof.events() if e.device_type == DeviceType.CUDA]
-    if not kernels:
+    events = [e for e in prof.events() if e.device_type == DeviceType.CUDA]
+    if not events:
         raise RuntimeError("torch.profiler recorded no CUDA kernels")
-    return summarize_kernels(kernels)
+    out = summarize_kernels([(e.name, e.time_range.elapsed_us()) for e in events])
+    out["timeline"] = gpu_timeline([(e.time_range.start, e.time_range.end) for e in events])
+    if trace is not None:
+        import gzip
+        import tempfile
+        trace.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            raw = Path(tmp) / "trace.json"
+            prof.export_chrome_trace(str(raw))
+            with open(raw, "rb") as src, gzip.open(trace, "wb") as dst:
+                dst.write(src.read())
+        out["trace"] = trace.name
+    return out
 
 
 def quantized_gemm_shapes(model, run) -> list[dict]:
@@ -308,9 +346,9 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
             for (op, m, k, n), c in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))]
 
 
-def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device) -> None:
+def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device, trace: Path | None = None) -> None:
     """The profiling pass into ``rec``; a failure of any piece goes to rec["components_error"]
-    and leaves the arm's timing alone."""
+    and leaves the arm's timing alone. ``trace``: where the kernel profile's Chrome trace goes."""
     errors = []
     try:
         rec.update(profile_components(model, targets, fn, calls, device))
@@ -318,7 +356,7 @@ def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device)
         errors.append(f"components: {type(e).__name__}: {e}"[:300])
     if device.type == "cuda":
         try:
-            rec["kernels"] = profile_kernels(fn, device)
+            rec["kernels"] = profile_kernels(fn, device, trace)
         except Exception as e:
             errors.append(f"kernels: {type(e).__name__}: {e}"[:300])
     if errors:
@@ -342,14 +380,15 @@ def _load(adapter, size, device, dtype, seed):
 def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda", seed: int = 0,
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
         compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
-        fp32_matmul: str = "high", compile_scope: str = "components") -> dict:
+        fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None) -> dict:
     """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
     own ``compile_model`` sets, and matters for the float32 parts no arm quantizes (pi0.5 keeps
     its vision tower and projector in float32). ``compile_scope``: "components" compiles the
     adapter's ``compile_targets``; "whole" its ``compile_targets_whole`` (fewer, larger graphs:
-    no eager code between them, longer compiles)."""
+    no eager code between them, longer compiles). ``trace_dir``: the kernel profile of each arm
+    also writes its Chrome trace there (``trace-<policy>-<arm>.json.gz``)."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import SiteWeightOnly, fuse_site_gemms, kernel_reference_agreement, set_backend
@@ -440,7 +479,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
             if profile_calls > 0:
-                profile_arm(rec, model, targets, observation_to_action, profile_calls, dev)
+                trace = Path(trace_dir) / f"trace-{policy}-{arm}.json.gz" if trace_dir else None
+                profile_arm(rec, model, targets, observation_to_action, profile_calls, dev, trace)
         except Exception as e:  # an arm that fails is reported, the others still run
             rec["error"] = f"{type(e).__name__}: {e}"[:500]
         finally:
@@ -576,9 +616,10 @@ def main(argv=None) -> int:
     p.add_argument("--profile-calls", type=int, default=5,
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
+    p.add_argument("--trace-dir", default="", help="write each arm's profiled call as a Chrome trace (gzip) here")
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
         fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope,
-        profile_calls=a.profile_calls)
+        profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None)
     return 0

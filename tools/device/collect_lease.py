@@ -5,7 +5,8 @@
 Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself
 does not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log, each
 sweep's JSON sweep-m<M>-<device>-<date>.json (the W4A16 one sweep-w4a16-...), the dispatch table tuning-<device>-<date>.json,
-the kernel and policy benchmark JSONs keep their own names. A name already taken gets a letter
+the kernel and policy benchmark JSONs keep their own names; the policy logs and the Chrome traces
+of the profiled calls get device and date (trace-<policy>-<arm>-<device>-<date>.json.gz). A name already taken gets a letter
 (b, c, ...), so nothing recorded before is overwritten. --ship-table also installs the table as
 fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a
 table already shipped for the same device (later entries replace earlier ones of the same shape).
@@ -102,6 +103,10 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
                 print(f"shipped {shipped} ({len(merged['configs'])} entries)")
         for j in sorted(work.glob("kernels-*.json")) + sorted((work / "policy").glob("policy-*.json")):
             put(j, j.name, json_commit=True)
+        for t in sorted((work / "policy").glob("trace-*.json.gz")):  # Chrome traces of profiled calls
+            put(t, f"{t.name[:-len('.json.gz')]}-{slug}-{date}.json.gz")
+        for log in sorted((work / "policy").glob("policy-*.log")):
+            put(log, f"{log.stem}-{slug}-{date}.log")
         for log in ("bench.log", "smoke.log"):
             if (work / log).is_file():
                 put(work / log, f"{Path(log).stem}-{slug}-{date}.log")

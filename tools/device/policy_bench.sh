@@ -4,6 +4,7 @@
 # Builds the kernels if needed, then runs the whole-policy latency protocol (python -m fq.bench
 # policy, all five arms) for each policy; the JSON (rewritten after every arm) and logs go to $OUT.
 # ARMS, BUDGET_S (seconds for all policies, default 540), EXTRA (more bench flags) and SHAPES may be set.
+# Each arm's profiled call is also written as a Chrome trace, $OUT/trace-<policy>-<arm>.json.gz.
 # Then, with the time left, the fq arms' GEMM launches are timed shape by shape (python -m fq.bench
 # kernels --policy-shapes).
 set -uo pipefail
@@ -28,7 +29,7 @@ policies=("$@")
 for pol in "${policies[@]}"; do
   left=$(( BUDGET_S - ($(date +%s) - t0) ))
   [[ $left -lt 60 ]] && { echo "skipping $pol: ${left}s left"; continue; }
-  timeout "$left" python3 -m fq.bench policy --policy "$pol" --arms "$ARMS" --out "$OUT" ${EXTRA:-} \
+  timeout "$left" python3 -m fq.bench policy --policy "$pol" --arms "$ARMS" --out "$OUT" --trace-dir "$OUT" ${EXTRA:-} \
     >"$OUT/policy-$pol.log" 2>&1
   echo "$pol rc=$? at $(( $(date +%s) - t0 ))s"
   grep -v -i "warn\|flax\|^{" "$OUT/policy-$pol.log" | tail -30
