@@ -418,7 +418,8 @@ W4A16_SHAPES = (
     (1536, 3072, (1, 8, 32)),   # GR00T N1.7 DiT AdaLN modulation: 1536 -> 2 x 1536
     (1536, 9216, (1, 8, 32)),   # 1536 -> 6 x 1536
     (1024, 37 * 3072, (1,)),    # pi0.5's stacked adaRMS site: 37 modulation linears in one GEMV
-)
+    (1536, 33 * 3072, (1,)),    # GR00T N1.7's stacked AdaLN site (32 blocks' norm1.linear + proj_out_1),
+)                               # one GEMV per step where a step's blocks share one compiled graph
 
 
 def w4a16_rows(bw, log=print, shapes=W4A16_SHAPES):
