@@ -690,6 +690,15 @@ cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStre
 // nt = 6 (48-token groups) is for 33-48 tokens (GR00T's DiT runs 41): a quarter less MMA work and
 // activation bytes per stage than nt = 8, so a third ring stage fits; explicit only (linear_cfg,
 // the sweep) until a sweep shows where it wins.
+// The instance of (nt, wr) = (KEYS / 10, KEYS % 10) that `key` names, or cudaErrorInvalidValue.
+template <int MODE, typename T16, bool LEAN, int... KEYS>
+cudaError_t launch_key(int key, const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStream_t st, bool pdl) {
+  cudaError_t r = cudaErrorInvalidValue;
+  (void)((key == KEYS ? (r = launch_t<MODE, T16, KEYS / 10, KEYS % 10, LEAN>(g, c, ws, ctr, st, pdl), true) : false) ||
+         ...);
+  return r;
+}
+
 template <int MODE, typename T16>
 cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStream_t st, bool pdl) {
   if (c.split < 1 || g.K % 32 != 0) return cudaErrorInvalidValue;
@@ -697,57 +706,15 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
   if (c.split > (g.K + BK - 1) / BK) return cudaErrorInvalidValue;
   const int key = c.nt * 10 + c.wr;
   if constexpr (MODE == W4A16) {
-    if (c.lean) {
-      switch (key) {
-        case 11: return launch_t<MODE, T16, 1, 1, true>(g, c, ws, ctr, st, pdl);
-        case 12: return launch_t<MODE, T16, 1, 2, true>(g, c, ws, ctr, st, pdl);
-        case 14: return launch_t<MODE, T16, 1, 4, true>(g, c, ws, ctr, st, pdl);
-        case 21: return launch_t<MODE, T16, 2, 1, true>(g, c, ws, ctr, st, pdl);
-        default: break;
-      }
-    } else {
-      switch (key) {
-        case 11: return launch_t<MODE, T16, 1, 1>(g, c, ws, ctr, st, pdl);
-        case 12: return launch_t<MODE, T16, 1, 2>(g, c, ws, ctr, st, pdl);
-        case 14: return launch_t<MODE, T16, 1, 4>(g, c, ws, ctr, st, pdl);
-        case 21: return launch_t<MODE, T16, 2, 1>(g, c, ws, ctr, st, pdl);
-        case 42: return launch_t<MODE, T16, 4, 2>(g, c, ws, ctr, st, pdl);
-        case 84: return launch_t<MODE, T16, 8, 4>(g, c, ws, ctr, st, pdl);
-        default: break;
-      }
-    }
+    return c.lean ? launch_key<MODE, T16, true, 11, 12, 14, 21>(key, g, c, ws, ctr, st, pdl)
+                  : launch_key<MODE, T16, false, 11, 12, 14, 21, 42, 84>(key, g, c, ws, ctr, st, pdl);
   } else if (c.lean) {
-    if constexpr (MODE == W4A4_S8 || MODE == W8A8) {
-      switch (key) {
-        case 21: return launch_t<MODE, T16, 2, 1, true>(g, c, ws, ctr, st, pdl);
-        case 22: return launch_t<MODE, T16, 2, 2, true>(g, c, ws, ctr, st, pdl);
-        case 24: return launch_t<MODE, T16, 2, 4, true>(g, c, ws, ctr, st, pdl);
-        case 41: return launch_t<MODE, T16, 4, 1, true>(g, c, ws, ctr, st, pdl);
-        case 42: return launch_t<MODE, T16, 4, 2, true>(g, c, ws, ctr, st, pdl);
-        case 44: return launch_t<MODE, T16, 4, 4, true>(g, c, ws, ctr, st, pdl);
-        case 62: return launch_t<MODE, T16, 6, 2, true>(g, c, ws, ctr, st, pdl);
-        case 64: return launch_t<MODE, T16, 6, 4, true>(g, c, ws, ctr, st, pdl);
-        case 82: return launch_t<MODE, T16, 8, 2, true>(g, c, ws, ctr, st, pdl);
-        case 84: return launch_t<MODE, T16, 8, 4, true>(g, c, ws, ctr, st, pdl);
-        default: break;
-      }
-    }
+    if constexpr (MODE == W4A4_S8 || MODE == W8A8)
+      return launch_key<MODE, T16, true, 21, 22, 24, 41, 42, 44, 62, 64, 82, 84>(key, g, c, ws, ctr, st, pdl);
+    return cudaErrorInvalidValue;
   } else {
-    switch (key) {
-      case 21: return launch_t<MODE, T16, 2, 1>(g, c, ws, ctr, st, pdl);
-      case 22: return launch_t<MODE, T16, 2, 2>(g, c, ws, ctr, st, pdl);
-      case 24: return launch_t<MODE, T16, 2, 4>(g, c, ws, ctr, st, pdl);
-      case 41: return launch_t<MODE, T16, 4, 1>(g, c, ws, ctr, st, pdl);
-      case 42: return launch_t<MODE, T16, 4, 2>(g, c, ws, ctr, st, pdl);
-      case 44: return launch_t<MODE, T16, 4, 4>(g, c, ws, ctr, st, pdl);
-      case 62: return launch_t<MODE, T16, 6, 2>(g, c, ws, ctr, st, pdl);
-      case 64: return launch_t<MODE, T16, 6, 4>(g, c, ws, ctr, st, pdl);
-      case 82: return launch_t<MODE, T16, 8, 2>(g, c, ws, ctr, st, pdl);
-      case 84: return launch_t<MODE, T16, 8, 4>(g, c, ws, ctr, st, pdl);
-      default: break;
-    }
+    return launch_key<MODE, T16, false, 21, 22, 24, 41, 42, 44, 62, 64, 82, 84>(key, g, c, ws, ctr, st, pdl);
   }
-  return cudaErrorInvalidValue;
 }
 
 template <int MODE, bool DEEP>
