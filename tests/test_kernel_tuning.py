@@ -113,3 +113,15 @@ def test_output_mismatch_counts_every_differing_output():
     y[0, 0] = float("nan")
     assert kb.output_mismatch(y, ref).startswith("2 of 3")
     assert "expected (1, 3)" in kb.output_mismatch(ref.float(), ref)
+
+
+def test_sweep_summary_reads_the_best_per_kind_and_the_wrong_outputs():
+    sweep = [_rec(1, 9.0), _rec(1, 8.0, p=(8, 4, 2)), _rec(9, 6.5), _rec(9, 3.0, err="wrong output: 1 of 5 outputs differ"),
+             _rec(3, 7.0, p=(1, 1, 64), split=4), _rec(5, None, err="refused"), _rec("auto", 9.1),
+             _rec(1, 5.0, bits=8), _rec("auto", 5.5, bits=8)]
+    got = {(r["bits"]): r for r in kb.sweep_summary(sweep)}
+    w4 = got[4]
+    assert w4["auto_us"] == 9.1 and w4["best_us"] == 6.5 and w4["best"] == {"kind": 9, "p": [8, 2, 1], "split": 0}
+    assert w4["best_per_kind"] == {"1": 8.0, "3": 7.0, "9": 6.5}
+    assert w4["wrong"] == [{"kind": 9, "p": [8, 2, 1], "split": 0, "err": "wrong output: 1 of 5 outputs differ"}]
+    assert got[8]["best_us"] == 5.0 and got[8]["wrong"] == []

@@ -395,6 +395,31 @@ def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03) -> list[dict]:
     return out
 
 
+def sweep_summary(sweep: list[dict]) -> list[dict]:
+    """Per (shape, M, bits) of a sweep: the heuristic's time, the best configuration and its time,
+    the best of each kind (so kind 9 can be read against kind 1 at the same shape), and the
+    configurations whose output was wrong."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in sweep:
+        groups.setdefault((r["shape"], r["M"], r["bits"]), []).append(r)
+    out = []
+    for (shape, M, bits), recs in groups.items():
+        timed = [r for r in recs if r["kind"] != "auto" and r.get("us") and not r.get("err")]
+        auto = next((r for r in recs if r["kind"] == "auto"), {})
+        best = min(timed, key=lambda r: r["us"], default=None)
+        per_kind: dict[str, float] = {}
+        for r in timed:
+            k = str(r["kind"])
+            per_kind[k] = min(per_kind.get(k, float("inf")), r["us"])
+        out.append({"shape": shape, "M": M, "bits": bits, "auto_us": auto.get("us"), "auto_err": auto.get("err"),
+                    "best_us": best["us"] if best else None,
+                    "best": None if best is None else {"kind": best["kind"], "p": best["p"], "split": best.get("split", 0)},
+                    "best_per_kind": dict(sorted(per_kind.items())),
+                    "wrong": [{"kind": r["kind"], "p": r["p"], "split": r.get("split", 0), "err": r["err"]}
+                              for r in recs if str(r.get("err", "")).startswith("wrong output")]})
+    return out
+
+
 def write_tuning(path: Path, entries: list[dict], device: str, meta: dict) -> dict:
     """Merge ``entries`` into the dispatch table at ``path`` (same device: an entry of the same
     bits, M, K, N is replaced; another device's file is refused) and write it."""

@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from fq.bench.kernels import device_slug, write_tuning  # noqa: E402
+from fq.bench.kernels import device_slug, sweep_summary, write_tuning  # noqa: E402
 from fq.kernels import TUNING_DIR, read_tuning  # noqa: E402
 
 
@@ -86,7 +86,7 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             m = re.fullmatch(r"sweep-(m\d+|w4a16)", d.name)
             if m and d.is_dir():
                 for j in sorted(d.glob("*.json")):
-                    put(j, f"sweep-{m.group(1)}-{slug}-{date}.json", json_commit=True)
+                    print_sweep(put(j, f"sweep-{m.group(1)}-{slug}-{date}.json", json_commit=True))
         table = work / "tuning.json"
         if table.is_file():
             tdev, _ = read_tuning(table)  # a malformed table stops here, naming the entry
@@ -111,6 +111,16 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             if (work / log).is_file():
                 put(work / log, f"{Path(log).stem}-{slug}-{date}.log")
     return filed
+
+
+def print_sweep(path: Path) -> None:
+    """One line per (shape, M, bits) of a filed sweep: heuristic, best, best per kind, wrong outputs."""
+    for r in sweep_summary(json.loads(path.read_text()).get("sweep", [])):
+        fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+        kinds = " ".join(f"k{k}={v:.2f}" for k, v in r["best_per_kind"].items())
+        wrong = f"  WRONG OUTPUT: {len(r['wrong'])} configurations" if r["wrong"] else ""
+        print(f"{path.name}: {r['shape']} M={r['M']} W{r['bits']}: auto {fmt(r['auto_us'])} us, best "
+              f"{fmt(r['best_us'])} us {r['best']}; {kinds}{wrong}")
 
 
 def main(argv=None) -> int:
