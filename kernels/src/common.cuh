@@ -108,15 +108,24 @@ FQ_DEV uint32_t pack8_s4(uint32_t x, uint32_t y) {
 // subtracting 136 / 1032 is exact.
 template <typename T>
 FQ_DEV uint32_t int4pair_to_f16x2(uint32_t w_shifted);
+// (a & MASK) ^ c as one LOP3 (immLut 0x6A = (0xF0 & 0xCC) ^ 0xAA). Written as two C++ operations,
+// ptxas keeps both constants as immediates and needs two LOP3s (one immediate each): a third of
+// the W4A16 unpack. Here c is a register (the magic constant, loaded once).
+template <uint32_t MASK>
+FQ_DEV uint32_t and_xor(uint32_t a, uint32_t c) {
+  uint32_t d;
+  asm("lop3.b32 %0, %1, %2, %3, 0x6A;\n" : "=r"(d) : "r"(a), "n"(MASK), "r"(c));
+  return d;
+}
 template <>
 FQ_DEV uint32_t int4pair_to_f16x2<__nv_bfloat16>(uint32_t ws) {
-  uint32_t v = (ws & 0x000F000Fu) ^ 0x43084308u;
+  uint32_t v = and_xor<0x000F000Fu>(ws, 0x43084308u);
   __nv_bfloat162 r = __hsub2(*reinterpret_cast<__nv_bfloat162*>(&v), __floats2bfloat162_rn(136.f, 136.f));
   return *reinterpret_cast<uint32_t*>(&r);
 }
 template <>
 FQ_DEV uint32_t int4pair_to_f16x2<__half>(uint32_t ws) {
-  uint32_t v = (ws & 0x000F000Fu) ^ 0x64086408u;
+  uint32_t v = and_xor<0x000F000Fu>(ws, 0x64086408u);
   __half2 r = __hsub2(*reinterpret_cast<__half2*>(&v), __floats2half2_rn(1032.f, 1032.f));
   return *reinterpret_cast<uint32_t*>(&r);
 }
