@@ -394,12 +394,9 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     if constexpr (MODE == W8A8) {  // ldmatrix rows (mma_chunk_s8_ldsm)
       a_off = ks * C::A_SLICE + (rt * 16 + (lane & 7) + 8 * ((lane >> 3) & 1)) * C::ASTRIDE + 16 * (lane >> 4);
       b_off = C::A_BYTES + ks * C::B_SLICE + (lane & 7) * C::BSTRIDE + 16 * (lane >> 3);
-    } else if constexpr (MODE == W4A16) {  // 64 bytes (32 channels) of one token per thread
+    } else {  // 32 channels of one token per thread: 32 bytes of codes, 64 of bf16/fp16 (W4A16)
       a_off = ks * C::A_SLICE + (rt * 16 + gq) * C::ASTRIDE + tq * 16;
-      b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 64;
-    } else {
-      a_off = ks * C::A_SLICE + (rt * 16 + gq) * C::ASTRIDE + tq * 16;
-      b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * 32;
+      b_off = C::A_BYTES + ks * C::B_SLICE + gq * C::BSTRIDE + tq * (C::BROW / 4);
     }
     uint32_t cur = sbase, nxt = sbase + (STAGES - 1) * C::STAGE_BYTES;  // slots of stages it, it + STAGES - 1
     const uint32_t last = sbase + (STAGES - 1) * C::STAGE_BYTES;
@@ -452,8 +449,8 @@ __global__ void __launch_bounds__(THREADS, 2) skinny_kernel(GemmArgs g, int spli
     const int row = rt * 16 + gq;
 
     if constexpr (MODE == W4A16) {
-      mma_chunk_w4a16<T16, NT>(acc, As + row * C::ASTRIDE + tq * 16, Bs + gq * C::BSTRIDE + tq * 64, C::ASTRIDE,
-                               C::BSTRIDE);
+      mma_chunk_w4a16<T16, NT>(acc, As + row * C::ASTRIDE + tq * 16, Bs + gq * C::BSTRIDE + tq * (C::BROW / 4),
+                               C::ASTRIDE, C::BSTRIDE);
     } else {
       mma_chunk_int<MODE, NT>(acc, As, Bs, row, gq, tq, C::ASTRIDE, C::BSTRIDE);
     }
