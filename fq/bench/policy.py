@@ -239,7 +239,7 @@ def gpu_timeline(intervals, top_n: int = 5) -> dict:
     (launches, graph replays, eager code between compiled targets)."""
     iv = sorted((float(a), float(b)) for a, b in intervals if b >= a)
     if not iv:
-        return {"span_ms": 0.0, "busy_ms": 0.0, "idle_ms": 0.0, "gaps": []}
+        return {"span_ms": 0.0, "busy_ms": 0.0, "idle_ms": 0.0, "gaps": 0, "top_gaps": []}
     busy, gaps = 0.0, []
     cur_a, cur_b = iv[0]
     for a, b in iv[1:]:
@@ -270,15 +270,9 @@ def profile_kernels(fn, device: torch.device, trace: Path | None = None) -> dict
         raise RuntimeError("torch.profiler recorded no CUDA kernels")
     out = summarize_kernels([(e.name, e.time_range.elapsed_us()) for e in events])
     out["timeline"] = gpu_timeline([(e.time_range.start, e.time_range.end) for e in events])
-    if trace is not None:
-        import gzip
-        import tempfile
+    if trace is not None:  # a name ending in .gz: the profiler gzips it
         trace.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory() as tmp:
-            raw = Path(tmp) / "trace.json"
-            prof.export_chrome_trace(str(raw))
-            with open(raw, "rb") as src, gzip.open(trace, "wb") as dst:
-                dst.write(src.read())
+        prof.export_chrome_trace(str(trace))
         out["trace"] = trace.name
     return out
 
