@@ -125,3 +125,32 @@ def test_sweep_summary_reads_the_best_per_kind_and_the_wrong_outputs():
     assert w4["best_per_kind"] == {"1": 8.0, "3": 7.0, "9": 6.5}
     assert w4["wrong"] == [{"kind": 9, "p": [8, 2, 1], "split": 0, "err": "wrong output: 1 of 5 outputs differ"}]
     assert got[8]["best_us"] == 5.0 and got[8]["wrong"] == []
+
+
+def test_sweep_point_times_only_what_the_check_passes(monkeypatch):
+    """The per-(shape, M, bits) step of both sweeps on CPU stand-ins: a candidate whose output the
+    check refuses, or that raises, is recorded with its error and no time; the automatic choice is
+    timed even when its check fails; every record is logged."""
+    import torch
+    monkeypatch.setattr(kb, "bench", lambda fn: float(fn().sum()))  # 'time' = the output's sum
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda *a: None)  # no device here
+    weights = [torch.full((2,), float(i)) for i in range(kb.NCOPY)]
+    good = lambda w: w + 1  # noqa: E731
+    bad = lambda w: w - 100  # noqa: E731
+
+    def boom(w):
+        raise ValueError("refused: shared memory\nsecond line")
+
+    logs = []
+    base = {"shape": "t", "M": 1, "K": 32, "N": 2, "bits": 4}
+    recs = kb.sweep_point(base, [({"kind": 1, "p": [2, 1, 1]}, good), ({"kind": 9, "p": [2, 1, 1]}, bad),
+                                 ({"kind": 5, "p": [2, 2, 0], "split": 3}, boom)],
+                          bad, weights, lambda y: None if bool((y >= 0).all()) else "negative", logs.append, "W4")
+    assert [r["kind"] for r in recs] == [1, 9, 5, "auto"]
+    assert recs[0]["us"] == pytest.approx(float((weights[1] + 1).sum())) and "err" not in recs[0]
+    assert recs[1]["us"] is None and recs[1]["err"] == "wrong output: negative"
+    assert recs[2]["us"] is None and recs[2]["err"] == "refused: shared memory" and recs[2]["split"] == 3
+    assert recs[3]["us"] is not None and recs[3]["err"] == "wrong output: negative"
+    assert sum(line.startswith("sweeprec ") for line in logs) == 4
+    assert any("AUTOMATIC" in line for line in logs)
+    assert any("2 configurations gave wrong outputs" in line for line in logs)  # the automatic one among them

@@ -186,6 +186,55 @@ def output_mismatch(y: torch.Tensor, ref: torch.Tensor) -> str | None:
     return None if bad == 0 else f"{bad} of {y.numel()} outputs differ from fq.integer.integer_linear"
 
 
+def sweep_point(base: dict, cands, auto, weights, check, log=print, label: str = "") -> list[dict]:
+    """The records of one (shape, M, bits) of a sweep. ``cands``: (record fields, run) pairs, each
+    ``run(w)`` the GEMM on weight copy ``w``; ``auto``: the automatic choice's ``run``. Each is first
+    run once on ``weights[0]`` and ``check(y)`` (None, or what is wrong) judges its output: a
+    candidate that fails is recorded with ``err`` ("wrong output: ..." or the error it raised) and
+    no time; the automatic choice is timed anyway (the table needs it) and its error logged
+    loudly. Then each is timed over the rotated weight copies (:func:`bench`). Every record is
+    logged as it is made, so a run cut short keeps what it measured."""
+    def judge(run):
+        try:
+            why = check(run(weights[0]))
+        except Exception as ex:  # noqa: BLE001 - recorded like a refused configuration
+            torch.cuda.synchronize()
+            return str(ex).splitlines()[0][:100]
+        return None if why is None else "wrong output: " + why
+
+    def timed(run):
+        it = [0]
+
+        def fn():
+            it[0] = (it[0] + 1) % NCOPY
+            return run(weights[it[0]])
+        return _try(fn)
+
+    recs = []
+    for fields, run in cands:
+        err = judge(run)
+        t, err = (None, err) if err else timed(run)
+        recs.append({**base, **fields, "us": t, **({"err": err} if err else {})})
+        log("sweeprec " + json.dumps(recs[-1]))
+    auto_err = judge(auto)
+    t, _ = timed(auto)
+    best = min((r for r in recs if r["us"]), key=lambda r: r["us"], default=None)
+    recs.append({**base, "kind": "auto", "us": t, **({"err": auto_err} if auto_err else {})})
+    where = f"{base['shape']} M={base['M']} {label}"
+    if auto_err:
+        log(f"sweep {where}: the AUTOMATIC kernel's {auto_err}")
+    log("sweeprec " + json.dumps(recs[-1]))
+    wrong = [r for r in recs if str(r.get("err", "")).startswith("wrong output")]
+    if wrong:
+        log(f"sweep {where}: {len(wrong)} configurations gave wrong outputs, "
+            f"first kind={wrong[0]['kind']} p={wrong[0]['p']} ({wrong[0]['err']})")
+    if best:
+        log(f"sweep {base['shape']:16s} M={base['M']:5d} {label}: auto {t or float('nan'):8.2f} us, best "
+            f"{best['us']:8.2f} us kind={best['kind']} p={best['p']}"
+            + (f" split={best['split']}" if best.get("split") else ""))
+    return recs
+
+
 def run_sweep(shapes, ms, log=print, skip_kinds=()):
     """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
     ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run).
@@ -235,70 +284,30 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 ref = integer_linear(C, D, w4_first if bits == 4 else W8[0], s, b).to(torch.bfloat16)
-
-                def verify(run):
-                    """(None, None) where run(weights) gives the reference's bits, else (None, why)."""
-                    try:
-                        why = output_mismatch(run(Ws[0]), ref)
-                    except Exception as ex:  # noqa: BLE001 - recorded like a refused configuration
-                        torch.cuda.synchronize()
-                        return None, str(ex).splitlines()[0][:100]
-                    return (None, "wrong output: " + why) if why else (None, None)
-
+                cands = []
                 for kind, p0, p1, p2, *rest in cfgs:
                     if kind == 7 and bits == 8:  # nothing to unpack: kind 3's kernel
                         continue
                     p3 = rest[0] if rest else 0
-                    it = [0]
 
                     def run(w, kind=kind, p0=p0, p1=p1, p2=p2, p3=p3, C=C, D=D, bits=bits):
                         return _linear_cfg(C, D, w, s, b, bits, kind, p0, p1, p2, None, p3)
-
-                    def fn(run=run, Ws=Ws):
-                        it[0] = (it[0] + 1) % NCOPY
-                        return run(Ws[it[0]])
-
-                    t, err = verify(run)
-                    if err is None:
-                        t, err = _try(fn)
-                    rec = {"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": kind, "p": [p0, p1, p2],
-                           "us": t}
-                    if p3:
-                        rec["split"] = p3
-                    if err:
-                        rec["err"] = err
-                    out.append(rec)
-                    log("sweeprec " + json.dumps(rec))  # a run cut short keeps what it measured
+                    cands.append(({"kind": kind, "p": [p0, p1, p2], **({"split": p3} if p3 else {})}, run))
                 auto = {4: torch.ops.fq.w4a4_linear, 8: torch.ops.fq.w8a8_linear}[bits]
-                it = [0]
-
-                def fa(C=C, D=D, Ws=Ws, auto=auto):
-                    it[0] = (it[0] + 1) % NCOPY
-                    return auto(C, D, Ws[it[0]], s, b, None)
-
-                _, auto_err = verify(lambda w, C=C, D=D, auto=auto: auto(C, D, w, s, b, None))
-                t, _ = _try(fa)
-                best = min((r for r in out if r["shape"] == name and r["M"] == M and r["bits"] == bits and r["us"]),
-                           key=lambda r: r["us"], default=None)
-                out.append({"shape": name, "M": M, "K": K, "N": N, "bits": bits, "kind": "auto", "us": t})
-                if auto_err:  # the timing stays (the table needs it); the error is loud
-                    out[-1]["err"] = auto_err
-                    log(f"sweep {name} M={M} W{bits}: the AUTOMATIC kernel's {auto_err}")
-                log("sweeprec " + json.dumps(out[-1]))
-                wrong = [r for r in out if r["shape"] == name and r["M"] == M and r["bits"] == bits
-                         and str(r.get("err", "")).startswith("wrong output")]
-                if wrong:
-                    log(f"sweep {name} M={M} W{bits}: {len(wrong)} configurations gave wrong outputs, "
-                        f"first kind={wrong[0]['kind']} p={wrong[0]['p']} ({wrong[0]['err']})")
-                if best:
-                    log(f"sweep {name:16s} M={M:5d} W{bits}: auto {t or float('nan'):8.2f} us, best {best['us']:8.2f} us "
-                        f"kind={best['kind']} p={best['p']}" + (f" split={best['split']}" if best.get("split") else ""))
+                out += sweep_point({"shape": name, "M": M, "K": K, "N": N, "bits": bits}, cands,
+                                   lambda w, C=C, D=D, auto=auto: auto(C, D, w, s, b, None), Ws,
+                                   lambda y, ref=ref: output_mismatch(y, ref), log, f"W{bits}")
         del W4, W8, w4_first
         torch.cuda.empty_cache()
     return out
 
 
 W4A16_CONFIGS = ((1, 1), (1, 2), (1, 4), (2, 1))  # (nt, wr) of the small-token W4A16 instances
+
+
+def w4a16_shape_name(K: int, N: int) -> str:
+    """The shape name of a W4A16 GEMV in benchmark rows and sweep records."""
+    return f"w4a16.{K}x{N}"
 
 
 def run_sweep_w4a16(shapes=None, log=print):
@@ -310,7 +319,7 @@ def run_sweep_w4a16(shapes=None, log=print):
     from fq.quant import pack_int4
     out = []
     for K, N, ms in W4A16_SHAPES if shapes is None else shapes:
-        name = f"w4a16.{K}x{N}"
+        name = w4a16_shape_name(K, N)
         g = torch.Generator(device="cuda").manual_seed(7)
         w_first = torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g)
         W4 = [pack_int4(w_first)] + [pack_int4(torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8,
@@ -322,53 +331,20 @@ def run_sweep_w4a16(shapes=None, log=print):
             ref = X.double() @ (w_first.double() * s.double()[:, None]).T + b.double()
             tol = ref.abs() * 2.0 ** -7 + 1e-3 * (float(ref.abs().max()) + 1) / 64
 
-            def verify(run):
-                try:
-                    err = (run(W4[0]).double() - ref).abs()
-                except Exception as ex:  # noqa: BLE001 - recorded like a refused configuration
-                    torch.cuda.synchronize()
-                    return str(ex).splitlines()[0][:100]
-                bad = int((err > tol).sum())
-                return None if bad == 0 else f"wrong output: {bad} of {err.numel()} outputs outside bf16 rounding"
+            def check(y, ref=ref, tol=tol):
+                bad = int(((y.double() - ref).abs() > tol).sum())
+                return None if bad == 0 else f"{bad} of {y.numel()} outputs outside bf16 rounding"
 
-            cfgs = [(lean, nt, wr, split) for nt, wr in W4A16_CONFIGS if M > 8 or nt == 1
-                    for split in (1, 2, 4) if split <= (K + 127) // 128 for lean in (0, 1)]
-            for lean, nt, wr, split in cfgs:
-                it = [0]
-
-                def run(w, nt=nt, wr=wr, split=split, lean=lean, X=X):
-                    return torch.ops.fq.w4a16_cfg(X, w, s, b, nt, split, wr, lean)
-
-                def fn(run=run):
-                    it[0] = (it[0] + 1) % NCOPY
-                    return run(W4[it[0]])
-
-                err = verify(run)
-                t, err = (None, err) if err else _try(fn)
-                rec = {"shape": name, "M": M, "K": K, "N": N, "bits": 16, "kind": 9 if lean else 1,
-                       "p": [nt, wr, split], "us": t}
-                if err:
-                    rec["err"] = err
-                out.append(rec)
-                log("sweeprec " + json.dumps(rec))
-            it = [0]
-
-            def fa(X=X):
-                it[0] = (it[0] + 1) % NCOPY
-                return torch.ops.fq.w4a16_linear(X, W4[it[0]], s, b)
-
-            auto_err = verify(lambda w, X=X: torch.ops.fq.w4a16_linear(X, w, s, b))
-            t, _ = _try(fa)
-            out.append({"shape": name, "M": M, "K": K, "N": N, "bits": 16, "kind": "auto", "us": t})
-            if auto_err:
-                out[-1]["err"] = auto_err
-                log(f"sweep {name} M={M} W4A16: the AUTOMATIC kernel's {auto_err}")
-            log("sweeprec " + json.dumps(out[-1]))
-            best = min((r for r in out if r["shape"] == name and r["M"] == M and r["kind"] != "auto" and r["us"]),
-                       key=lambda r: r["us"], default=None)
-            if best:
-                log(f"sweep {name:16s} M={M:5d} W4A16: auto {t or float('nan'):8.2f} us, best {best['us']:8.2f} us "
-                    f"kind={best['kind']} p={best['p']}")
+            cands = []
+            for nt, wr in W4A16_CONFIGS:
+                for split in (1, 2, 4):
+                    for lean in (0, 1):
+                        if (M > 8 or nt == 1) and split <= (K + 127) // 128:
+                            def run(w, nt=nt, wr=wr, split=split, lean=lean, X=X):
+                                return torch.ops.fq.w4a16_cfg(X, w, s, b, nt, split, wr, lean)
+                            cands.append(({"kind": 9 if lean else 1, "p": [nt, wr, split]}, run))
+            out += sweep_point({"shape": name, "M": M, "K": K, "N": N, "bits": 16}, cands,
+                               lambda w, X=X: torch.ops.fq.w4a16_linear(X, w, s, b), W4, check, log, "W4A16")
         del W4, w_first
         torch.cuda.empty_cache()
     return out
@@ -467,7 +443,7 @@ def w4a16_rows(bw, log=print, shapes=W4A16_SHAPES):
                 it[0] = (it[0] + 1) % NCOPY
                 return it[0]
 
-            r = {"shape": f"w4a16.{K}x{N}", "M": M, "K": K, "N": N,
+            r = {"shape": w4a16_shape_name(K, N), "M": M, "K": K, "N": N,
                  "bf16_us": bench(lambda: torch.nn.functional.linear(X, Wb[nxt()], b.to(torch.bfloat16))),
                  "w4a16_us": bench(lambda: kernels.w4a16_linear(X, W4[nxt()], s, b)),
                  "roof_w4_bytes_us": K * N * 0.5 / (bw * 1e12) * 1e6}
@@ -658,8 +634,8 @@ def main(argv=None) -> int:
     sweep = []
     parts = [(name, lambda kn=kn, name=name: run_sweep({name: kn}, ms, skip_kinds=skip))
              for name, kn in (shapes.items() if args.sweep else ())]
-    parts += [(f"w4a16.{K}x{N}", lambda sh=sh: run_sweep_w4a16([sh]))
-              for sh in (W4A16_SHAPES if args.sweep_w4a16 else ()) for K, N, _ in [sh]]
+    parts += [(w4a16_shape_name(*sh[:2]), lambda sh=sh: run_sweep_w4a16([sh]))
+              for sh in (W4A16_SHAPES if args.sweep_w4a16 else ())]
     for name, sweep_one in parts:
         part = sweep_one()
         sweep += part

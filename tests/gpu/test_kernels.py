@@ -288,6 +288,11 @@ def _w4a16_ref(x, w, s, b):
     return y + b if b is not None else y
 
 
+def _w4a16_tol(ref, dtype=torch.bfloat16):
+    """One rounding of the activations' dtype relative, plus a floor for outputs near zero."""
+    return ref.abs() * (2.0 ** -7 if dtype == torch.bfloat16 else 2.0 ** -10) + 1e-3 * (ref.abs().max() + 1) / 64
+
+
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 @pytest.mark.parametrize("m,k,n,nt,split", [(1, 1536, 9216, 0, 0), (4, 1536, 3072, 1, 2), (16, 1024, 200, 2, 1),
                                             (33, 2048, 512, 8, 4), (100, 96, 64, 0, 0), (8, 100, 40, 0, 0)])
@@ -304,7 +309,7 @@ def test_w4a16(rng, dtype, m, k, n, nt, split):
     ref = _w4a16_ref(x, w, s, b)
     assert y.dtype == dtype
     err = (y.cpu().float() - ref).abs()
-    tol = ref.abs() * (2.0 ** -7 if dtype == torch.bfloat16 else 2.0 ** -10) + 1e-3 * (ref.abs().max() + 1) / 64
+    tol = _w4a16_tol(ref, dtype)
     assert bool((err <= tol).all()), f"max err {float(err.max())} (ref scale {float(ref.abs().max())})"
 
 
@@ -320,7 +325,7 @@ def test_w4a16_configurations_and_lean_issue(rng, m, k, n, split):
     b = torch.randn(n, generator=rng)
     args = [t.to(DEV) for t in (x, pack_int4(w), s, b)]
     ref = _w4a16_ref(x, w, s, b)
-    tol = ref.abs() * 2.0 ** -7 + 1e-3 * (ref.abs().max() + 1) / 64
+    tol = _w4a16_tol(ref)
     for nt, wr in ((1, 1), (1, 2), (1, 4), (2, 1)):
         sp = min(split, (k + 127) // 128)
         y = torch.ops.fq.w4a16_cfg(*args, nt, sp, wr, 0)
