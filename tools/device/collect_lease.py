@@ -32,11 +32,13 @@ from fq.kernels import TUNING_DIR, read_tuning  # noqa: E402
 
 
 def free_name(dest: Path) -> Path:
-    """dest, or dest with a letter after its stem (b, c, ...) when dest exists."""
+    """dest, or dest with a letter before its extension (b, c, ...; x.json.gz -> xb.json.gz) when
+    dest exists."""
     if not dest.exists():
         return dest
+    ext = ".json.gz" if dest.name.endswith(".json.gz") else dest.suffix
     for c in "bcdefghijklmnopqrstuvwxyz":
-        alt = dest.with_name(f"{dest.stem}{c}{dest.suffix}")
+        alt = dest.with_name(f"{dest.name[:-len(ext)]}{c}{ext}")
         if not alt.exists():
             return alt
     raise FileExistsError(f"{dest}: every lettered name is taken")
