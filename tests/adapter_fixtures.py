@@ -3,6 +3,8 @@
 A test module sets ``ADAPTER`` (the adapter class) and ``N_CAL``, ``N_HELD``, ``RESERVOIR``, then
 imports these fixtures by name; each module gets its own tiny policy, sites and statistics.
 """
+import types
+
 import pytest
 import torch
 
@@ -82,3 +84,14 @@ def check_deployment_layout_save_reload(adapter, policy, model, sites, preset_na
     assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
     assert fuse_site_gemms(fresh.model) == n_fused
     assert torch.equal(unfused, adapter.heldout_outputs(fresh, None))
+
+
+class Float64Torch(types.ModuleType):
+    """``torch`` for one module, with ``torch.float32`` meaning float64: a test patches it into a
+    policy module to run that module's float32 arithmetic in float64 (the fold-exactness tests)."""
+
+    def __init__(self):
+        super().__init__("torch")
+
+    def __getattr__(self, name):
+        return torch.float64 if name == "float32" else getattr(torch, name)

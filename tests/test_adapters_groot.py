@@ -15,7 +15,6 @@ import collections
 import copy
 import importlib
 import time
-import types
 
 import pytest
 import torch
@@ -33,7 +32,7 @@ from fq.presets import load_preset
 from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
-from adapter_fixtures import check_deployment_layout_save_reload
+from adapter_fixtures import Float64Torch, check_deployment_layout_save_reload
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = GROOT_TINY
@@ -166,16 +165,6 @@ def test_fold_only_matches_the_float_policy_float32(adapter, policy, specs, stat
     assert diff <= 1e-5
 
 
-class _Float64Torch(types.ModuleType):
-    """``torch`` for one module, with ``torch.float32`` meaning float64 (see the test below)."""
-
-    def __init__(self):
-        super().__init__("torch")
-
-    def __getattr__(self, name):
-        return torch.float64 if name == "float32" else getattr(torch, name)
-
-
 def test_fold_only_matches_the_float_policy_float64(monkeypatch):
     """In float64 the fold is exact to rounding (<= 1e-10).
 
@@ -186,7 +175,7 @@ def test_fold_only_matches_the_float_policy_float64(monkeypatch):
     dtype (float64); nothing else changes.
     """
     monkeypatch.setattr(importlib.import_module("transformers.models.qwen3_vl.modeling_qwen3_vl"), "torch",
-                        _Float64Torch())
+                        Float64Torch())
     adapter = GrootN17Adapter(calibration_count=4, heldout_count=4)
     policy = adapter.load("tiny", dtype=torch.float64)
     assert {p.dtype for p in policy.model.parameters()} == {torch.float64}

@@ -14,7 +14,6 @@ import dataclasses
 import copy
 import importlib
 import json
-import types
 
 import pytest
 import torch
@@ -30,7 +29,7 @@ from fq.presets import load_preset
 from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
-from adapter_fixtures import check_deployment_layout_save_reload
+from adapter_fixtures import Float64Torch, check_deployment_layout_save_reload
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = PI05_TINY
@@ -146,16 +145,6 @@ def test_fold_only_matches_the_float_policy_float32(adapter, policy, specs, stat
     assert diff <= 1e-5
 
 
-class _Float64Torch(types.ModuleType):
-    """``torch`` for one module, with ``torch.float32`` meaning float64 (see the test below)."""
-
-    def __init__(self):
-        super().__init__("torch")
-
-    def __getattr__(self, name):
-        return torch.float64 if name == "float32" else getattr(torch, name)
-
-
 def _pirms_norm(self, x):
     var = torch.mean(torch.square(x), dim=-1, keepdim=True)
     return x * torch.rsqrt(var + self.eps)
@@ -186,7 +175,7 @@ def test_fold_only_matches_the_float_policy_float64(monkeypatch):
     """
     for mod in ("lerobot.policies.pi05.modeling_pi05", "lerobot.policies.common.flow_matching",
                 "transformers.models.gemma.modeling_gemma"):
-        monkeypatch.setattr(importlib.import_module(mod), "torch", _Float64Torch())
+        monkeypatch.setattr(importlib.import_module(mod), "torch", Float64Torch())
     from lerobot.policies.pi_gemma import PiGemmaRMSNorm
 
     monkeypatch.setattr(PiGemmaRMSNorm, "_norm", _pirms_norm)
