@@ -52,7 +52,7 @@ from typing import Iterable
 __all__ = [
     "repo_root", "run_dir", "claims", "record_claim", "record_recomputed", "record_not_run", "record_setting",
     "record_analogue", "record_recorded", "recorded_claims", "save_artifact", "load_artifact", "status_of",
-    "collect", "write_report", "TOLERANCES", "HOW", "NOT_RUN", "notebook_for", "summary_counts", "claim_rows",
+    "collect", "write_report", "TOLERANCES", "HOW", "NOT_RUN", "notebook_for", "notebook_claims", "summary_counts", "claim_rows",
 ]
 
 HOW = ("recomputed", "measured", "recorded", "setting")
@@ -101,6 +101,11 @@ def notebook_for(claim) -> str | None:
     if claim.source == "sec:threats" and claim.id.startswith(_ROBOT_THREATS):
         return "08_real_robot"
     return _SOURCE_NOTEBOOK.get(claim.source)
+
+
+def notebook_claims(notebook: str) -> list:
+    """The claims a notebook records (those :func:`notebook_for` sends to it), in the paper's order."""
+    return [c for c in claims() if notebook_for(c) == notebook]
 
 
 # ---------------------------------------------------------------------------- places

@@ -43,8 +43,7 @@ from fq.reported import load_reported
 
 claims = load_reported()
 root = report.repo_root()
-SOURCES = ("tab:success", "tab:sota", "sec:accuracy/main", "sec:sota")
-mine = [c for c in claims if c.source in SOURCES or (c.source == "sec:threats" and report.notebook_for(c) == "06_libero")]
+mine = report.notebook_claims("06_libero")
 print(f"{len(mine)} claims: {sum(1 for c in mine if c.recomputable)} recomputable from printed inputs")
 
 # %% [markdown]
@@ -140,7 +139,7 @@ left = [c.id for c in mine if not c.recomputable and c.id not in recorded_here
 report.record_recorded(left, reason_if_missing="needs closed-loop LIBERO: its scene assets (hub download), the "
                                                "fine-tuned checkpoints and a GPU; paired p values also need per-task "
                                                "counts, which the paper does not print")
-rows = report.claim_rows(source=SOURCES)
+rows = report.claim_rows([c.id for c in mine])
 rows["status"].str.split(":").str[0].value_counts()
 
 # %% [markdown]

@@ -41,8 +41,7 @@ from fq.stats import mean_abs_task_difference, paired_t_over_tasks, wilson_inter
 
 claims = load_reported()
 root = report.repo_root()
-SOURCES = ("tab:simpler", "sec:accuracy/simplerenv")
-mine = [c for c in claims if c.source in SOURCES]
+mine = report.notebook_claims("07_simplerenv")
 grid, arms = latex.source_grid("tab:simpler")
 tasks = [r for r, _ in grid if r != "Mean"]
 print(f"{len(mine)} claims; tasks: {tasks}; arms: {arms}")
@@ -116,7 +115,7 @@ print(f"{len(camp_rows)} (arm, task) cells from campaign logs" if camp_rows else
 left = [c.id for c in mine if not c.recomputable and c.id not in settings | measured]
 report.record_recorded(left, reason_if_missing="needs SimplerEnv (GR00T fork, not on PyPI) with its assets, the GR00T "
                                                "N1.6 Bridge checkpoint (another lerobot release) and a GPU")
-report.claim_rows(source=SOURCES)["status"].str.split(":").str[0].value_counts()
+report.claim_rows([c.id for c in mine])["status"].str.split(":").str[0].value_counts()
 
 # %% [markdown]
 # ## Figures

@@ -41,8 +41,7 @@ from fq.stats import fisher_exact, wilson_interval
 
 claims = load_reported()
 root = report.repo_root()
-SOURCES = ("tab:robot", "tab:robot_aloha", "tab:robot_pi", "sec:robot")
-mine = [c for c in claims if c.source in SOURCES or (c.source == "sec:threats" and report.notebook_for(c) == "08_real_robot")]
+mine = report.notebook_claims("08_real_robot")
 print(f"{len(mine)} claims, {sum(1 for c in mine if c.recomputable)} recomputable from printed inputs")
 
 # %% [markdown]
@@ -120,7 +119,7 @@ report.record_recorded([i for i in left if i not in cosines],
                        reason_if_missing="physical trials on single-arm ALOHA / SO-101 with a Jetson AGX Orin (no robot here)")
 report.record_recorded(cosines, reason_if_missing="needs the logged ALOHA / SO-101 observations and the fine-tuned "
                                                   "N1.7 / pi0.5 checkpoints (not public)")
-report.claim_rows(source=SOURCES)["status"].str.split(":").str[0].value_counts()
+report.claim_rows([c.id for c in mine])["status"].str.split(":").str[0].value_counts()
 
 # %% [markdown]
 # ## Figure

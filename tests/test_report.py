@@ -261,3 +261,16 @@ def test_execute_ok_and_failing_notebooks(tmp_path, run_dir):
     r = notebook_runner.execute(bad, tier="smoke", run_dir=run_dir, timeout=120)
     assert not r.ok and "boom in a cell" in r.error
     assert (run_dir / "notebooks" / "02_bad.ipynb").exists()
+
+
+def test_notebook_claims_partition_the_claims_among_the_notebooks():
+    """Every claim belongs to exactly one existing notebook, and the robot limitations go to 08."""
+    names = [p.stem for p in notebook_runner.discover()]
+    per = {n: report.notebook_claims(n) for n in names}
+    ids = [c.id for cs in per.values() for c in cs]
+    all_ids = [c.id for c in load_reported()]
+    assert len(ids) == len(set(ids)) and set(ids) == set(all_ids)
+    assert all(c.source in ("tab:simpler", "sec:accuracy/simplerenv") for c in per["07_simplerenv"])
+    robot_threats = [c for c in per["08_real_robot"] if c.source == "sec:threats"]
+    assert robot_threats and all(c.id.startswith("text_limitations.") for c in robot_threats)
+    assert not any(c.id.startswith("text_limitations.robot.") for c in per["06_libero"])
