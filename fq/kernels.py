@@ -51,7 +51,7 @@ TUNING_DIR = Path(__file__).resolve().with_name("kernel_tuning")
 BUILD_HINT = "build them with `kernels/build.sh` (docs/kernels.md), or point FQ_KERNELS_LIB at a built libfq_kernels.so"
 
 _lock = threading.Lock()
-_state: dict = {"loaded": False, "error": None, "path": None, "archs": None}
+_state: dict = {"loaded": False, "error": None, "path": None, "archs": None, "tuning_ok": False}
 
 
 def library_path() -> Path:
@@ -97,7 +97,17 @@ def _register_fakes() -> None:
 
 
 def load() -> Path:
-    """Load the extension (once). Raises KernelUnavailableError naming the fix when it is missing."""
+    """Load the extension (once) and install the dispatch tables of :func:`tuning_files`. Raises
+    KernelUnavailableError naming the fix when the extension is missing, and KernelTuningError on
+    every call while a table cannot be installed (it is re-read each time: fix the file, or set
+    ``FQ_KERNEL_TUNING=off``); a bad table never lets the kernels run without it unnoticed."""
+    path = _load_library()
+    if not _state["tuning_ok"]:
+        install_tuning()
+    return path
+
+
+def _load_library() -> Path:
     with _lock:
         if _state["loaded"]:
             return _state["path"]
@@ -114,7 +124,6 @@ def load() -> Path:
             _state["error"] = f"fq CUDA kernels at {path} failed to load ({ex}); rebuild: {BUILD_HINT}"
             raise KernelUnavailableError(_state["error"]) from ex
         _state.update(loaded=True, path=path, archs=_built_archs(path))
-    install_tuning()
     return path
 
 
@@ -170,8 +179,7 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
     """Install the dispatch tables of ``files`` (default :func:`tuning_files`) into the loaded
     extension, replacing what it held for their devices; ``files=[]`` clears every device's
     table. Returns the number of entries per device name."""
-    if not _state["loaded"]:
-        load()
+    _load_library()
     files = tuning_files() if files is None else files
     per_device: dict[str, list[tuple[int, ...]]] = {}
     for f in files:
@@ -181,15 +189,21 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
         if per_device:
             raise KernelUnavailableError(f"the fq kernels at {_state['path']} predate the dispatch table "
                                          f"({', '.join(map(str, files))}): {BUILD_HINT}")
+        _state["tuning_ok"] = True
         return {}
     with _lock:
+        installed = {}
         for dev in set(_state.get("tuned", {})) | set(per_device):
             rows = per_device.get(dev, [])
-            torch.ops.fq.set_tuning(dev, [v for r in rows for v in r])
-        _state["tuned"] = {d: len(r) for d, r in per_device.items()}
+            # the extension keeps one entry per key (the last): count what it holds, not the rows
+            n = int(torch.ops.fq.set_tuning(dev, [v for r in rows for v in r]))
+            if rows:
+                installed[dev] = n
+        _state["tuned"] = installed
         # named relative to the checkout (results must not carry this machine's paths)
         _state["tuning_files"] = [str(Path(f).resolve().relative_to(REPO)) if Path(f).resolve().is_relative_to(REPO)
                                   else Path(f).name for f in files]
+        _state["tuning_ok"] = True
     return dict(_state["tuned"])
 
 

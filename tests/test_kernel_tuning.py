@@ -154,3 +154,42 @@ def test_sweep_point_times_only_what_the_check_passes(monkeypatch):
     assert sum(line.startswith("sweeprec ") for line in logs) == 4
     assert any("AUTOMATIC" in line for line in logs)
     assert any("2 configurations gave wrong outputs" in line for line in logs)  # the automatic one among them
+
+
+@pytest.fixture
+def fake_extension(tmp_path, monkeypatch):
+    """fq.kernels with a stand-in extension: load_library does nothing and ``set_tuning`` keeps the
+    last entry of each key, as the C++ table does; a fresh module state."""
+    lib = tmp_path / "libfq_kernels.so"
+    lib.write_bytes(b"")
+    monkeypatch.setenv("FQ_KERNELS_LIB", str(lib))
+    monkeypatch.setattr(kernels, "_state", {"loaded": False, "error": None, "path": None, "archs": None,
+                                            "tuning_ok": False})
+    monkeypatch.setattr(kernels.torch.ops, "load_library", lambda p: None)
+    monkeypatch.setattr(kernels, "_register_fakes", lambda: None)
+    tables = {}
+
+    def set_tuning(dev, flat):
+        rows = [tuple(flat[i:i + 9]) for i in range(0, len(flat), 9)]
+        tables[dev] = {r[:4]: r[4:] for r in rows}
+        return len(tables[dev])
+
+    monkeypatch.setattr(kernels.torch.ops, "fq", type("FakeFq", (), {"set_tuning": staticmethod(set_tuning)})())
+    return tables
+
+
+def test_a_bad_table_fails_every_load_until_it_is_fixed(tmp_path, monkeypatch, fake_extension):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    monkeypatch.setenv("FQ_KERNEL_TUNING", str(bad))
+    for _ in range(2):  # not only the first call: the kernels never run without the table unnoticed
+        with pytest.raises(KernelTuningError, match="bad.json"):
+            kernels.load()
+    good = tmp_path / "good.json"
+    good.write_text(json.dumps({"device": DEV, "configs": [
+        {"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 1, "p": [8, 2, 1]},
+        {"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 9, "p": [6, 2, 1]}]}))  # same key: the last one counts
+    monkeypatch.setenv("FQ_KERNEL_TUNING", str(good))
+    kernels.load()
+    assert fake_extension[DEV] == {(4, 41, 1536, 1536): (9, 6, 2, 1, 0)}
+    assert kernels.tuning_state()["entries"] == {DEV: 1}
