@@ -20,7 +20,7 @@ def _entry(M, us, kind=9):
     return {"bits": 4, "M": M, "K": 1536, "N": 1536, "kind": kind, "p": [6, 2, 1], "us": us, "auto_us": 2 * us}
 
 
-def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41,), base=3.0):
+def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41,), base=3.0, swept=()):
     work = tmp_path / f"work-{name}"
     (work / "sweep-m41").mkdir(parents=True)
     (work / "policy").mkdir()
@@ -30,7 +30,8 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "sweep-w4a16").mkdir()
     (work / "sweep-w4a16" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
     (work / "tuning.json").write_text(json.dumps({"device": table_device,
-                                                  "configs": [_entry(m, base + m / 100) for m in entries]}))
+                                                  "configs": [_entry(m, base + m / 100) for m in entries],
+                                                  "measured": [{"swept": [[4, m, 1536, 1536] for m in swept]}]}))
     (work / "policy" / "policy-pi05.log").write_text("pi05 rc=0\n")
     (work / "policy" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
     (work / "policy" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
@@ -83,3 +84,13 @@ def test_a_lease_without_its_device_line_is_named(tmp_path):
         tf.add(work, arcname=".")
     with pytest.raises(FileNotFoundError, match="gpu.txt"):
         cl.collect(tgz, "c", "2026-12-18", tmp_path / "b")
+
+
+def test_a_lease_where_the_heuristic_won_drops_the_shipped_entry_and_ships_no_empty_table(tmp_path):
+    out, tdir = tmp_path / "bench", tmp_path / "tuning"
+    cl.collect(_lease(tmp_path, "a.tgz", entries=(41, 50)), "c1", "2026-12-18", out, True, tdir)
+    # the second lease swept M = 50 again and kept no entry there: the heuristic is as fast now
+    cl.collect(_lease(tmp_path, "b.tgz", entries=(), swept=(50,)), "c2", "2026-12-18", out, True, tdir)
+    assert [e["M"] for e in json.loads((tdir / "h100.json").read_text())["configs"]] == [41]
+    filed = cl.collect(_lease(tmp_path, "c.tgz", entries=(), swept=(41,)), "c3", "2026-12-18", out, True, tdir)
+    assert not (tdir / "h100.json").exists() and tdir / "h100.json" not in filed

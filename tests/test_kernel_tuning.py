@@ -193,3 +193,17 @@ def test_a_bad_table_fails_every_load_until_it_is_fixed(tmp_path, monkeypatch, f
     kernels.load()
     assert fake_extension[DEV] == {(4, 41, 1536, 1536): (9, 6, 2, 1, 0)}
     assert kernels.tuning_state()["entries"] == {DEV: 1}
+
+
+def test_a_later_sweep_where_the_heuristic_wins_drops_the_entry(tmp_path):
+    f = tmp_path / "t.json"
+    first = [_rec(1, 5.0), _rec("auto", 9.0), _rec(1, 5.0, N=6144), _rec("auto", 9.0, N=6144)]
+    kb.write_tuning(f, kb.tuning_from_sweep(first), DEV, {"date": "d1"}, swept=kb.swept_keys(first))
+    assert [e["N"] for e in json.loads(f.read_text())["configs"]] == [1536, 6144]
+    # N = 1536 again, now with the heuristic fastest; N = 6144 not swept (its entry stays);
+    # a shape whose heuristic was not timed decides nothing
+    later = [_rec(1, 5.0), _rec("auto", 4.0), _rec(1, 1.0, K=6144)]
+    assert kb.swept_keys(later) == [[4, 41, 1536, 1536]]
+    doc = kb.write_tuning(f, kb.tuning_from_sweep(later), DEV, {"date": "d2"}, swept=kb.swept_keys(later))
+    assert [e["N"] for e in doc["configs"]] == [6144]
+    assert doc["measured"][-1]["swept"] == [[4, 41, 1536, 1536]]

@@ -354,21 +354,35 @@ def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03) -> list[dict]:
     """Dispatch-table entries (:func:`fq.kernels.read_tuning`'s format) from a sweep: for each
     (bits, M, K, N) the fastest explicit configuration, kept where it beats the heuristic choice
     ("auto", timed in the same run) by more than ``min_gain``; elsewhere the heuristic stays."""
-    groups: dict[tuple, list[dict]] = {}
-    for r in sweep:
-        groups.setdefault((r["bits"], r["M"], r["K"], r["N"]), []).append(r)
     out = []
-    for (bits, M, K, N), recs in sorted(groups.items()):
-        auto = next((r["us"] for r in recs if r["kind"] == "auto" and r.get("us")), None)
-        timed = [r for r in recs if r["kind"] != "auto" and r.get("us") and not r.get("err")]
-        if auto is None or not timed:
-            continue
+    for (bits, M, K, N), (auto, timed) in sorted(_decided(sweep).items()):
         best = min(timed, key=lambda r: r["us"])
         if best["us"] < auto * (1.0 - min_gain):
             out.append({"bits": bits, "M": M, "K": K, "N": N, "kind": best["kind"], "p": list(best["p"]),
                         "split": best.get("split", 0), "us": round(best["us"], 3), "auto_us": round(auto, 3),
                         "shape": best["shape"]})
     return out
+
+
+def _decided(sweep: list[dict]) -> dict[tuple, tuple[float, list[dict]]]:
+    """(bits, M, K, N) -> (the heuristic's time, the timed correct configurations) wherever a sweep
+    timed both, i.e. where it can say whether an entry should exist."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in sweep:
+        groups.setdefault((r["bits"], r["M"], r["K"], r["N"]), []).append(r)
+    out = {}
+    for k, recs in groups.items():
+        auto = next((r["us"] for r in recs if r["kind"] == "auto" and r.get("us")), None)
+        timed = [r for r in recs if r["kind"] != "auto" and r.get("us") and not r.get("err")]
+        if auto is not None and timed:
+            out[k] = (auto, timed)
+    return out
+
+
+def swept_keys(sweep: list[dict]) -> list[list[int]]:
+    """The (bits, M, K, N) a sweep decided (:func:`tuning_from_sweep` kept an entry or found the
+    heuristic as fast): a table merging this sweep drops its older entries there that did not win."""
+    return [list(k) for k in sorted(_decided(sweep))]
 
 
 def sweep_summary(sweep: list[dict]) -> list[dict]:
@@ -396,9 +410,12 @@ def sweep_summary(sweep: list[dict]) -> list[dict]:
     return out
 
 
-def write_tuning(path: Path, entries: list[dict], device: str, meta: dict) -> dict:
+def write_tuning(path: Path, entries: list[dict], device: str, meta: dict, swept=()) -> dict:
     """Merge ``entries`` into the dispatch table at ``path`` (same device: an entry of the same
-    bits, M, K, N is replaced; another device's file is refused) and write it."""
+    bits, M, K, N is replaced; another device's file is refused) and write it. ``swept`` are the
+    keys the new measurement decided (:func:`swept_keys`): an older entry at one of them that
+    ``entries`` does not renew is dropped, since the heuristic was as fast there. They are kept in
+    ``meta["swept"]``, so a table merged from this one drops the same entries."""
     doc = {"device": device, "configs": []}
     if path.exists():
         old = json.loads(path.read_text())
@@ -406,10 +423,11 @@ def write_tuning(path: Path, entries: list[dict], device: str, meta: dict) -> di
             raise ValueError(f"{path}: holds the dispatch table of {old.get('device')!r}, not {device!r}")
         doc = old
     key = lambda e: (e["bits"], e["M"], e["K"], e["N"])  # noqa: E731
-    merged = {key(e): e for e in doc["configs"]}
+    swept = {tuple(k) for k in swept}
+    merged = {key(e): e for e in doc["configs"] if key(e) not in swept}
     merged.update({key(e): e for e in entries})
     doc["configs"] = [merged[k] for k in sorted(merged)]
-    doc.setdefault("measured", []).append(meta)
+    doc.setdefault("measured", []).append({**meta, "swept": [list(k) for k in sorted(swept)]} if swept else meta)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(doc, indent=1) + "\n")
     return doc
@@ -643,7 +661,7 @@ def main(argv=None) -> int:
             entries = tuning_from_sweep(part)
             write_tuning(Path(args.tune_out), entries, props.name,
                          {"date": _dt.date.today().isoformat(), "commit": checkout_commit(), "shape": name,
-                          "ms": ms, "entries": len(entries)})
+                          "ms": ms, "entries": len(entries)}, swept=swept_keys(part))
             for e in entries:
                 print(f"tuned {e['shape']:16s} M={e['M']:5d} W{e['bits']}: kind {e['kind']} p={e['p']} "
                       f"split={e['split']} {e['us']:.2f} us (heuristic {e['auto_us']:.2f} us)", flush=True)

@@ -98,11 +98,16 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             if ship_table:
                 doc = json.loads(table.read_text())
                 shipped = tuning_dir / f"{slug}.json"
+                swept = [k for m in doc.get("measured", []) for k in m.get("swept", [])]
                 merged = write_tuning(shipped, doc["configs"], dev, {"date": date, "commit": commit,
-                                                                    "from": kept.name})
-                read_tuning(shipped)
-                filed.append(shipped)
-                print(f"shipped {shipped} ({len(merged['configs'])} entries)")
+                                                                    "from": kept.name}, swept=swept)
+                if merged["configs"]:
+                    read_tuning(shipped)
+                    filed.append(shipped)
+                    print(f"shipped {shipped} ({len(merged['configs'])} entries)")
+                else:  # the heuristic is as fast wherever this device was swept: no table to ship
+                    shipped.unlink()
+                    print(f"not shipped: no entry beats the heuristic on {dev} ({shipped.name} removed)")
         for j in sorted(work.glob("kernels-*.json")) + sorted((work / "policy").glob("policy-*.json")):
             put(j, j.name, json_commit=True)
         for t in sorted((work / "policy").glob("trace-*.json.gz")):  # Chrome traces of profiled calls
