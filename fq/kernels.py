@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import threading
 from pathlib import Path
 
@@ -171,6 +172,9 @@ def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
             raise KernelTuningError(f"{where}: M, K and N must be positive")
         if not 1 <= ints[4] <= 9:
             raise KernelTuningError(f"{where}: unknown kernel kind {ints[4]} (linear_cfg kinds are 1-9)")
+        if ints[8] and (ints[0] == 16 or ints[4] not in (3, 4, 7)):
+            raise KernelTuningError(f"{where}: 'split' is the wgmma kinds' (3, 4, 7); the small-M kernel's "
+                                    f"split is p[2] (got split {ints[8]} with kind {ints[4]})")
         rows.append(tuple(ints))
     return doc["device"], rows
 
@@ -182,9 +186,11 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
     _load_library()
     files = tuning_files() if files is None else files
     per_device: dict[str, list[tuple[int, ...]]] = {}
+    where: dict[str, list[str]] = {}  # per device row: the file and entry it came from
     for f in files:
         dev, rows = read_tuning(f)
         per_device.setdefault(dev, []).extend(rows)
+        where.setdefault(dev, []).extend(f"{f}: configs[{i}]" for i in range(len(rows)))
     if not hasattr(torch.ops.fq, "set_tuning"):
         if per_device:
             raise KernelUnavailableError(f"the fq kernels at {_state['path']} predate the dispatch table "
@@ -196,7 +202,12 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
         for dev in set(_state.get("tuned", {})) | set(per_device):
             rows = per_device.get(dev, [])
             # the extension keeps one entry per key (the last): count what it holds, not the rows
-            n = int(torch.ops.fq.set_tuning(dev, [v for r in rows for v in r]))
+            try:
+                n = int(torch.ops.fq.set_tuning(dev, [v for r in rows for v in r]))
+            except RuntimeError as ex:  # the extension names the row; say which file and entry it is
+                m = re.search(r"set_tuning: row (\d+)", str(ex))
+                at = where[dev][int(m.group(1))] if m else ", ".join(map(str, files))
+                raise KernelTuningError(f"{at}: {str(ex).splitlines()[0]}") from None
             if rows:
                 installed[dev] = n
         _state["tuned"] = installed

@@ -43,6 +43,10 @@ def test_read_tuning_returns_rows_in_the_extension_order(tmp_path):
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 10, "p": [2, 1, 1]}]}, "kind 10"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 32, "N": 8, "kind": 1, "p": [2, 1]}]}, "list of 3"),
     ({"device": DEV, "configs": [{"bits": 4, "M": 1.5, "K": 32, "N": 8, "kind": 1, "p": [2, 1, 1]}]}, "integers"),
+    ({"device": DEV, "configs": [{"bits": 4, "M": 1, "K": 512, "N": 8, "kind": 1, "p": [2, 1, 1], "split": 4}]},
+     "small-M kernel's split is p[2]"),
+    ({"device": DEV, "configs": [{"bits": 16, "M": 1, "K": 512, "N": 8, "kind": 9, "p": [1, 4, 1], "split": 2}]},
+     "'split' is the wgmma kinds'"),
 ])
 def test_read_tuning_names_the_file_and_the_entry_at_fault(tmp_path, doc, says):
     f = tmp_path / "bad.json"

@@ -47,10 +47,13 @@ struct GemmArgs {
 //   skinny_workspace_words() int32 and a zeroed ticket counter per tile, skinny_tiles()).
 // lean: the stage loads issued from per-thread pointers computed once (kind 9; W4A16 through w4a16_cfg)
 struct SkinnyCfg { int nt, wr, split, stages, lean; };
+// Whether launch_skinny / launch_w4a16 hold the (nt, wr) instance (wbits 4, 8 or 16 for W4A16).
+bool skinny_has_instance(int wbits, int nt, int wr, bool lean);
 size_t skinny_workspace_words(int M, int N, SkinnyCfg c);
 size_t skinny_tiles(int M, int N, SkinnyCfg c);
 // Resident-activation small-M kernel (one token group, M <= 8 nt; cfg.split = CTAs, 0 = one wave).
 bool skinny_resident_fits(int M, int K, int wbits, SkinnyCfg cfg);
+bool skinny_resident_has_instance(int nt, int wr);
 cudaError_t launch_skinny_resident(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, cudaStream_t stream, bool pdl);
 cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, int* ws, int* ctr,
                           cudaStream_t stream, bool pdl);
@@ -64,6 +67,7 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
 // split: CTAs along K (cm = 1 only; > 1 needs a workspace of wgmma_workspace_words() int32 and a
 // zeroed ticket counter per tile, wgmma_tiles(), like the small-M kernel).
 struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; int split = 1; };
+bool wgmma_has_instance(WgmmaCfg c);  // the tile, cluster and split exist (any wbits)
 size_t wgmma_workspace_words(int M, int N, WgmmaCfg c);
 size_t wgmma_tiles(int M, int N, WgmmaCfg c);
 cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, int* ctr, cudaStream_t stream, bool pdl);

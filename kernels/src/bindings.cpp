@@ -187,13 +187,41 @@ std::map<TunedKey, TunedCfg>& tuned_table() {
   return t;
 }
 
+// Why a table row (bits, M, K, N, kind, p0, p1, p2, p3) names no launchable configuration, or "":
+// the instance must exist (the launchers' own lists), and a split only where the kind takes one.
+std::string tuned_row_problem(const int64_t* r) {
+  const int64_t bits = r[0], K = r[2], kind = r[4], p0 = r[5], p1 = r[6], p2 = r[7], p3 = r[8];
+  const int64_t chunks = (K + 127) / 128;
+  const auto small = [](int64_t v) { return v >= 0 && v <= 1024; };
+  if (!small(p0) || !small(p1) || !small(p2) || !small(p3)) return "p and split must be in [0, 1024]";
+  if (kind == 1 || kind == 2 || kind == 9) {  // small-M kernel (bits 16: W4A16): p = nt, wr, split
+    if (p3 != 0) return "a split of the wgmma kind only (the small-M kernel's split is p[2])";
+    if (p0 < 1 || p1 < 1) return "the small-M kernel needs an explicit nt and wr";
+    if (!fqk::skinny_has_instance(static_cast<int>(bits), static_cast<int>(p0), static_cast<int>(p1), kind == 9))
+      return "no such (nt, wr) instance of the small-M kernel";
+    if (p2 > chunks) return "p[2], the split, exceeds the 128-channel chunks of K";
+    return "";
+  }
+  if (kind == 5 || kind == 6 || kind == 8) {  // resident activations: p = nt, wr, CTAs
+    if (p3 != 0) return "a split of the wgmma kind only";
+    if (!fqk::skinny_resident_has_instance(static_cast<int>(p0), static_cast<int>(p1)))
+      return "no such (nt, wr) instance of the resident kernel";
+    return "";
+  }
+  // kinds 3, 4, 7: wgmma, p = wgm, wgn, bn; p3 the split
+  fqk::WgmmaCfg c{static_cast<int>(p0), static_cast<int>(p1), static_cast<int>(p2)};
+  c.cm = kind == 4 ? 2 : 1;
+  c.unpackers = kind == 7;
+  c.split = p3 > 0 ? static_cast<int>(p3) : 1;
+  if (!fqk::wgmma_has_instance(c)) return "no such wgmma tile (or split-K with a cluster)";
+  if (c.split > chunks) return "the split exceeds the 128-channel chunks of K";
+  return "";
+}
+
 // Replace the table's entries for one device name; returns how many it now holds for it.
 int64_t set_tuning(std::string device, at::IntArrayRef rows) {
   TORCH_CHECK(rows.size() % 9 == 0, "fq::set_tuning: rows must hold 9 integers each, got ", rows.size());
-  std::lock_guard<std::mutex> lock(g_tuned_mu);
-  auto& t = tuned_table();
-  for (auto it = t.begin(); it != t.end();) it = std::get<0>(it->first) == device ? t.erase(it) : std::next(it);
-  for (size_t i = 0; i < rows.size(); i += 9) {
+  for (size_t i = 0; i < rows.size(); i += 9) {  // every row first: a bad one leaves the table as it was
     const int64_t* r = &rows[i];
     TORCH_CHECK(r[0] == 4 || r[0] == 8 || r[0] == 16, "fq::set_tuning: row ", i / 9,
                 ": bits must be 4, 8 or 16 (W4A16), got ", r[0]);
@@ -201,6 +229,15 @@ int64_t set_tuning(std::string device, at::IntArrayRef rows) {
                 ": a W4A16 entry takes kind 1 or 9, got ", r[4]);
     TORCH_CHECK(r[1] > 0 && r[2] > 0 && r[3] > 0, "fq::set_tuning: row ", i / 9, ": M, K, N must be positive");
     TORCH_CHECK(r[4] >= 1 && r[4] <= 9, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
+    const std::string bad = tuned_row_problem(r);
+    TORCH_CHECK(bad.empty(), "fq::set_tuning: row ", i / 9, " (bits ", r[0], ", M ", r[1], ", K ", r[2], ", N ", r[3],
+                ", kind ", r[4], ", p ", r[5], " ", r[6], " ", r[7], ", split ", r[8], "): ", bad);
+  }
+  std::lock_guard<std::mutex> lock(g_tuned_mu);
+  auto& t = tuned_table();
+  for (auto it = t.begin(); it != t.end();) it = std::get<0>(it->first) == device ? t.erase(it) : std::next(it);
+  for (size_t i = 0; i < rows.size(); i += 9) {
+    const int64_t* r = &rows[i];
     t[TunedKey{device, r[0], r[1], r[2], r[3]}] = TunedCfg{r[4], r[5], r[6], r[7], r[8]};
   }
   int64_t n = 0;

@@ -24,6 +24,8 @@
 //   bf16 m16n8k16, step s = 2w + h, register r     <->  channels {32t + 8w + 2h + r, +4}
 // INT4 -> int8 on sm_90: each code is moved to the high nibble of its byte (value 16 * code), two
 // byte permutes restore channel order, and the int32 sum is shifted right by 4 (exact).
+#include <utility>
+
 #include "api.h"
 #include "common.cuh"
 
@@ -687,9 +689,20 @@ cudaError_t launch_t(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStre
 // nt = 6 (48-token groups) is for 33-48 tokens (GR00T's DiT runs 41): a quarter less MMA work and
 // activation bytes per stage than nt = 8, so a third ring stage fits; explicit only (linear_cfg,
 // the sweep) until a sweep shows where it wins.
+// The lists are the single source of what exists: the launcher below and skinny_has_instance
+// (the dispatch table's check) both read them. A key is nt * 10 + wr.
+using IntKeys = std::integer_sequence<int, 21, 22, 24, 41, 42, 44, 62, 64, 82, 84>;
+using W4A16Keys = std::integer_sequence<int, 11, 12, 14, 21, 42, 84>;
+using W4A16LeanKeys = std::integer_sequence<int, 11, 12, 14, 21>;
+template <int... KEYS>
+constexpr bool has_key(std::integer_sequence<int, KEYS...>, int key) {
+  return ((key == KEYS) || ...);
+}
+
 // The instance of (nt, wr) = (KEYS / 10, KEYS % 10) that `key` names, or cudaErrorInvalidValue.
 template <int MODE, typename T16, bool LEAN, int... KEYS>
-cudaError_t launch_key(int key, const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaStream_t st, bool pdl) {
+cudaError_t launch_key(std::integer_sequence<int, KEYS...>, int key, const GemmArgs& g, SkinnyCfg c, int* ws,
+                       int* ctr, cudaStream_t st, bool pdl) {
   cudaError_t r = cudaErrorInvalidValue;
   (void)((key == KEYS ? (r = launch_t<MODE, T16, KEYS / 10, KEYS % 10, LEAN>(g, c, ws, ctr, st, pdl), true) : false) ||
          ...);
@@ -703,14 +716,14 @@ cudaError_t launch_mode(const GemmArgs& g, SkinnyCfg c, int* ws, int* ctr, cudaS
   if (c.split > (g.K + BK - 1) / BK) return cudaErrorInvalidValue;
   const int key = c.nt * 10 + c.wr;
   if constexpr (MODE == W4A16) {
-    return c.lean ? launch_key<MODE, T16, true, 11, 12, 14, 21>(key, g, c, ws, ctr, st, pdl)
-                  : launch_key<MODE, T16, false, 11, 12, 14, 21, 42, 84>(key, g, c, ws, ctr, st, pdl);
+    return c.lean ? launch_key<MODE, T16, true>(W4A16LeanKeys{}, key, g, c, ws, ctr, st, pdl)
+                  : launch_key<MODE, T16, false>(W4A16Keys{}, key, g, c, ws, ctr, st, pdl);
   } else if (c.lean) {
     if constexpr (MODE == W4A4_S8 || MODE == W8A8)
-      return launch_key<MODE, T16, true, 21, 22, 24, 41, 42, 44, 62, 64, 82, 84>(key, g, c, ws, ctr, st, pdl);
+      return launch_key<MODE, T16, true>(IntKeys{}, key, g, c, ws, ctr, st, pdl);
     return cudaErrorInvalidValue;
   } else {
-    return launch_key<MODE, T16, false, 21, 22, 24, 41, 42, 44, 62, 64, 82, 84>(key, g, c, ws, ctr, st, pdl);
+    return launch_key<MODE, T16, false>(IntKeys{}, key, g, c, ws, ctr, st, pdl);
   }
 }
 
@@ -735,6 +748,13 @@ cudaError_t launch_resident_mode(const GemmArgs& g, SkinnyCfg c, cudaStream_t st
 }
 
 }  // namespace
+
+bool skinny_has_instance(int wbits, int nt, int wr, bool lean) {
+  const int key = nt * 10 + wr;
+  if (nt < 1 || nt > 9 || wr < 1 || wr > 9) return false;
+  if (wbits == 16) return lean ? has_key(W4A16LeanKeys{}, key) : has_key(W4A16Keys{}, key);
+  return (wbits == 4 || wbits == 8) && has_key(IntKeys{}, key);
+}
 
 size_t skinny_workspace_words(int M, int N, SkinnyCfg c) {
   if (c.split <= 1) return 0;
@@ -772,6 +792,13 @@ int resident_smem(int K, SkinnyCfg c) {
   if (c.stages == 0) return resident_smem_ring<MODE, false>(K, c);
   if (c.stages == 1) return resident_smem_ring<MODE, true>(K, c);
   return -1;
+}
+
+bool skinny_resident_has_instance(int nt, int wr) {
+  SkinnyCfg c{};
+  c.nt = nt;
+  c.wr = wr;
+  return resident_smem_ring<W8A8, false>(BK, c) > 0;  // the launcher's own switch
 }
 
 bool skinny_resident_fits(int M, int K, int wbits, SkinnyCfg c) {

@@ -452,28 +452,48 @@ cudaError_t launch_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStream
 
 // Instantiated tiles (wgm, wgn, bn): six without a cluster, the three largest also with CM = 2.
 // INT4 weights: U = 0 (consumers unpack, version 3) or U = 1 (unpacker warps, version 4; clusters
-// always use it); int8 weights have nothing to unpack (U = 0).
+// always use it); int8 weights have nothing to unpack (U = 0). visit_tile is the single list: it
+// calls f(Tile<...>{}) for the instance c names and says whether there is one (split-K is for the
+// cluster-free kernel); the launcher and wgmma_has_instance both go through it.
+template <int WGM_, int WGN_, int BN_, int CM_>
+struct Tile {
+  static constexpr int WGM = WGM_, WGN = WGN_, BN = BN_, CM = CM_;
+};
+template <typename F>
+bool visit_tile(WgmmaCfg c, F&& f) {
+  const auto is = [&](int wgm, int wgn, int bn) { return c.wgm == wgm && c.wgn == wgn && c.bn == bn; };
+  if (c.cm == 2) {
+    if (c.split != 1) return false;
+    if (is(2, 1, 256)) return f(Tile<2, 1, 256, 2>{}), true;
+    if (is(2, 1, 128)) return f(Tile<2, 1, 128, 2>{}), true;
+    if (is(1, 2, 128)) return f(Tile<1, 2, 128, 2>{}), true;
+    return false;
+  }
+  if (c.cm != 1) return false;
+  if (is(2, 1, 256)) return f(Tile<2, 1, 256, 1>{}), true;
+  if (is(2, 1, 128)) return f(Tile<2, 1, 128, 1>{}), true;
+  if (is(1, 2, 128)) return f(Tile<1, 2, 128, 1>{}), true;
+  if (is(1, 2, 64)) return f(Tile<1, 2, 64, 1>{}), true;
+  if (is(1, 1, 128)) return f(Tile<1, 1, 128, 1>{}), true;
+  if (is(1, 1, 64)) return f(Tile<1, 1, 64, 1>{}), true;
+  return false;
+}
+
 template <int WBITS, int U>
 cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaStream_t st, bool pdl) {
-  const int sp = c.split;
-  if (c.cm == 2) {
-    if (sp != 1) return cudaErrorInvalidValue;  // split-K is for the cluster-free kernel
-    if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 2, U>(g, 1, ws, ctr, st, pdl);
-    if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 2, U>(g, 1, ws, ctr, st, pdl);
-    if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 2, U>(g, 1, ws, ctr, st, pdl);
-    return cudaErrorInvalidValue;
-  }
-  if (c.cm != 1) return cudaErrorInvalidValue;
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 256) return launch_t<WBITS, 2, 1, 256, 1, U>(g, sp, ws, ctr, st, pdl);
-  if (c.wgm == 2 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 2, 1, 128, 1, U>(g, sp, ws, ctr, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 128) return launch_t<WBITS, 1, 2, 128, 1, U>(g, sp, ws, ctr, st, pdl);
-  if (c.wgm == 1 && c.wgn == 2 && c.bn == 64) return launch_t<WBITS, 1, 2, 64, 1, U>(g, sp, ws, ctr, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 128) return launch_t<WBITS, 1, 1, 128, 1, U>(g, sp, ws, ctr, st, pdl);
-  if (c.wgm == 1 && c.wgn == 1 && c.bn == 64) return launch_t<WBITS, 1, 1, 64, 1, U>(g, sp, ws, ctr, st, pdl);
-  return cudaErrorInvalidValue;
+  cudaError_t r = cudaErrorInvalidValue;
+  visit_tile(c, [&](auto t) {
+    using T = decltype(t);
+    r = launch_t<WBITS, T::WGM, T::WGN, T::BN, T::CM, U>(g, c.split, ws, ctr, st, pdl);
+  });
+  return r;
 }
 
 }  // namespace
+
+bool wgmma_has_instance(WgmmaCfg c) {
+  return c.split >= 1 && visit_tile(c, [](auto) {});
+}
 
 bool wgmma_compiled() {
   cudaFuncAttributes attr;

@@ -22,6 +22,7 @@ import pytest
 import torch
 
 from fq import kernels
+from fq.errors import KernelTuningError
 from fq.integer import integer_linear
 from fq.quant import pack_int4, site_prologue
 
@@ -457,6 +458,34 @@ def test_dispatch_table_w4a16_entry_is_taken(rng, tmp_path):
         kernels.install_tuning([])
         _, names2 = _kernel_names(lambda: kernels.w4a16_linear(x, wq, s, b))
         assert not any(", 1, 4, true>" in nm for nm in names2), names2
+    finally:
+        kernels.install_tuning()
+
+
+@pytest.mark.parametrize("entry, says", [
+    ({"bits": 16, "M": 1, "K": 1024, "N": 3072, "kind": 9, "p": [4, 2, 1]}, "no such (nt, wr) instance"),
+    ({"bits": 4, "M": 16, "K": 1024, "N": 512, "kind": 1, "p": [3, 2, 1]}, "no such (nt, wr) instance"),
+    ({"bits": 4, "M": 16, "K": 1024, "N": 512, "kind": 1, "p": [2, 2, 9]}, "exceeds the 128-channel chunks"),
+    ({"bits": 4, "M": 16, "K": 1024, "N": 512, "kind": 3, "p": [2, 2, 64]}, "no such wgmma tile"),
+    ({"bits": 8, "M": 16, "K": 1024, "N": 512, "kind": 4, "p": [2, 1, 256], "split": 2}, "no such wgmma tile"),
+    ({"bits": 8, "M": 16, "K": 1024, "N": 512, "kind": 5, "p": [4, 4, 0]}, "resident kernel"),
+])
+def test_dispatch_table_refuses_a_configuration_without_an_instance(tmp_path, entry, says):
+    """The extension checks every entry against the launchers' own instance lists when the table
+    is installed (not at the first GEMM of that shape), names the file and entry, and keeps the
+    table it held."""
+    import json
+    good = {"bits": 4, "M": 16, "K": 1024, "N": 512, "kind": 3, "p": [1, 1, 64], "split": 2}
+    table = tmp_path / "t.json"
+    table.write_text(json.dumps({"device": torch.cuda.get_device_name(), "configs": [good, entry]}))
+    ok = tmp_path / "ok.json"
+    ok.write_text(json.dumps({"device": torch.cuda.get_device_name(), "configs": [good]}))
+    try:
+        assert kernels.install_tuning([ok]) == {torch.cuda.get_device_name(): 1}
+        with pytest.raises(KernelTuningError) as ex:
+            kernels.install_tuning([table])
+        assert f"{table}: configs[1]" in str(ex.value) and says in str(ex.value), str(ex.value)
+        assert kernels.tuning_state()["entries"] == {torch.cuda.get_device_name(): 1}
     finally:
         kernels.install_tuning()
 
