@@ -349,6 +349,9 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     codes = at::constant_pad_nd(codes, {0, Kp - K}, 0);
     w = at::constant_pad_nd(w, {0, (Kp - K) * wbits / 8}, 0);
   }
+  // cp.async and TMA read 16-byte pieces: a contiguous view at an odd storage offset is copied
+  if (!aligned(codes.data_ptr(), 16)) codes = codes.clone();
+  if (!aligned(w.data_ptr(), 16)) w = w.clone();
   fqk::GemmArgs g{};
   g.a = codes.data_ptr<int8_t>();
   g.delta = delta.data_ptr<float>();
@@ -464,6 +467,8 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
     x = at::constant_pad_nd(x, {0, Kp - K}, 0);
     w = at::constant_pad_nd(w, {0, (Kp - K) / 2}, 0);
   }
+  if (!aligned(x.data_ptr(), 16)) x = x.clone();  // as in the integer GEMMs
+  if (!aligned(w.data_ptr(), 16)) w = w.clone();
   const int cc = device_cc(x);
   TORCH_CHECK(cc >= 80, "fq::w4a16_linear: needs compute capability >= 8.0");
   fqk::W4A16Args a{};

@@ -144,6 +144,30 @@ def test_linear_auto(rng, bits, m, k, n):
     _check_linear(y, a, delta, w, s, b, torch.float32)
 
 
+def _odd_offset(t: torch.Tensor) -> torch.Tensor:
+    """``t`` on the device as a contiguous view one element into its storage (not 16-byte aligned)."""
+    flat = torch.empty(t.numel() + 1, dtype=t.dtype, device=DEV)
+    flat[1:] = t.flatten().to(DEV)
+    v = flat[1:].view(t.shape)
+    assert v.is_contiguous() and v.data_ptr() % 16 != 0
+    return v
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+def test_linear_and_w4a16_take_inputs_at_an_odd_storage_offset(rng, bits):
+    """cp.async and TMA read 16-byte pieces; a contiguous view that does not start on 16 bytes is
+    copied by the binding, with the same output bits."""
+    m, k, n = 41, 1536, 512
+    a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+    op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
+    y = op(_odd_offset(a), delta.to(DEV), _odd_offset(wq), s.to(DEV), b.to(DEV), out_dtype=torch.float32)
+    _check_linear(y, a, delta, w, s, b, torch.float32)
+    if bits == 4:
+        x = torch.randn(4, k, generator=rng).to(torch.bfloat16)
+        want = kernels.w4a16_linear(x.to(DEV), wq.to(DEV), s.to(DEV), b.to(DEV))
+        assert torch.equal(kernels.w4a16_linear(_odd_offset(x), _odd_offset(wq), s.to(DEV), b.to(DEV)), want)
+
+
 @pytest.mark.parametrize("out_dtype", [torch.bfloat16, torch.float16])
 @pytest.mark.parametrize("bits", [4, 8])
 def test_linear_out_dtypes_and_no_bias(rng, bits, out_dtype):
