@@ -429,7 +429,9 @@ def write_tuning(path: Path, entries: list[dict], device: str, meta: dict, swept
     doc["configs"] = [merged[k] for k in sorted(merged)]
     doc.setdefault("measured", []).append({**meta, "swept": [list(k) for k in sorted(swept)]} if swept else meta)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(doc, indent=1) + "\n")
+    tmp = path.with_name(path.name + ".tmp")  # a sweep part killed mid-write leaves the old table whole
+    tmp.write_text(json.dumps(doc, indent=1) + "\n")
+    os.replace(tmp, path)
     return doc
 
 
