@@ -268,7 +268,11 @@ int* ticket_counters(int dev) {
   if (cudaStreamIsCapturing(at::cuda::getCurrentCUDAStream(), &st) != cudaSuccess ||
       st != cudaStreamCaptureStatusNone) {
     cudaGetLastError();
-    return nullptr;  // first use inside a capture: run without split-K (still correct)
+    // first use inside a capture: run without split-K. Integer outputs are the same bits; a
+    // W4A16 output can differ by float rounding of the sum, so say it (once).
+    TORCH_WARN_ONCE("fq kernels: the first split-K launch on device ", dev, " came inside a CUDA graph capture; "
+                    "the captured GEMMs run unsplit (run one call eagerly before capturing to keep split-K)");
+    return nullptr;
   }
   int* p = nullptr;
   if (cudaMalloc(&p, kMaxTickets * sizeof(int)) != cudaSuccess || cudaMemset(p, 0, kMaxTickets * sizeof(int)) != cudaSuccess) {
