@@ -219,8 +219,14 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
 
 
 def tuning_state() -> dict:
-    """The installed dispatch table: entries per device name and the files they came from."""
-    return {"entries": dict(_state.get("tuned", {})), "files": list(_state.get("tuning_files", []))}
+    """The installed dispatch table: entries per device name and the files they came from; with
+    CUDA, also the current device's name and how many entries it gets (0: a table made on another
+    model does not apply here, and the heuristics decide every shape)."""
+    st = {"entries": dict(_state.get("tuned", {})), "files": list(_state.get("tuning_files", []))}
+    if torch.cuda.is_available():
+        name = torch.cuda.get_device_name()
+        st.update(device=name, entries_for_device=st["entries"].get(name, 0))
+    return st
 
 
 def _arch_ok(device: torch.device | int | None = None) -> tuple[bool, str]:

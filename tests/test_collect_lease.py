@@ -94,3 +94,12 @@ def test_a_lease_where_the_heuristic_won_drops_the_shipped_entry_and_ships_no_em
     assert [e["M"] for e in json.loads((tdir / "h100.json").read_text())["configs"]] == [41]
     filed = cl.collect(_lease(tmp_path, "c.tgz", entries=(), swept=(41,)), "c3", "2026-12-18", out, True, tdir)
     assert not (tdir / "h100.json").exists() and tdir / "h100.json" not in filed
+
+
+def test_shipping_into_another_models_table_is_refused_before_anything_is_filed(tmp_path):
+    out, tdir = tmp_path / "bench", tmp_path / "tuning"
+    cl.collect(_lease(tmp_path, "a.tgz"), "c1", "2026-12-18", out, True, tdir)
+    pcie = "NVIDIA H100 PCIe"  # the same slug, another device
+    with pytest.raises(ValueError, match="without --ship-table"):
+        cl.collect(_lease(tmp_path, "b.tgz", device=pcie, table_device=pcie), "c2", "2026-12-18", out, True, tdir)
+    assert not (out / "gpu-tests-h100-2026-12-18b.log").exists()

@@ -197,6 +197,10 @@ def test_a_bad_table_fails_every_load_until_it_is_fixed(tmp_path, monkeypatch, f
     kernels.load()
     assert fake_extension[DEV] == {(4, 41, 1536, 1536): (9, 6, 2, 1, 0)}
     assert kernels.tuning_state()["entries"] == {DEV: 1}
+    monkeypatch.setattr(kernels.torch.cuda, "is_available", lambda: True)
+    for name, n in ((DEV, 1), ("NVIDIA H100 PCIe", 0)):
+        monkeypatch.setattr(kernels.torch.cuda, "get_device_name", lambda *a, name=name: name)
+        assert kernels.tuning_state()["device"] == name and kernels.tuning_state()["entries_for_device"] == n
 
 
 def test_a_later_sweep_where_the_heuristic_wins_drops_the_entry(tmp_path):

@@ -71,6 +71,12 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             tf.extractall(work, filter="data")
         dev = device_name(work)
         slug = device_slug(dev)
+        shipped = tuning_dir / f"{slug}.json"
+        if ship_table and shipped.is_file():  # refuse before filing anything, not halfway through
+            held = json.loads(shipped.read_text()).get("device")
+            if held != dev:
+                raise ValueError(f"{shipped}: holds the dispatch table of {held!r}, but the lease ran on {dev!r}; "
+                                 f"collect it without --ship-table")
         out.mkdir(parents=True, exist_ok=True)
 
         def put(src: Path, name: str, json_commit: bool = False) -> Path:
@@ -97,7 +103,6 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             kept = put(table, f"tuning-{slug}-{date}.json")
             if ship_table:
                 doc = json.loads(table.read_text())
-                shipped = tuning_dir / f"{slug}.json"
                 swept = [k for m in doc.get("measured", []) for k in m.get("swept", [])]
                 merged = write_tuning(shipped, doc["configs"], dev, {"date": date, "commit": commit,
                                                                     "from": kept.name}, swept=swept)
