@@ -397,6 +397,9 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     if (p1 > 0) c.wr = static_cast<int>(p1);
     if (p2 > 0) c.split = static_cast<int>(p2);
     c.lean = kind == 9 ? 1 : 0;  // INT4 through the s8 MMA on every architecture
+    TORCH_CHECK(fqk::skinny_has_instance(wb, c.nt, c.wr, c.lean != 0), name, ": no ", c.lean ? "lean " : "",
+                "instance (nt, wr) = (", c.nt, ", ", c.wr, ") of the small-M kernel (M=", M, ", K=", K, ", N=", N,
+                "; docs/kernels.md lists them)");
     skinny(c, kind == 2 && wbits == 4);
   } else if (kind == 5 || kind == 6 || kind == 8) {
     fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
@@ -494,6 +497,9 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   if (split > 0) c.split = static_cast<int>(split);
   if (wr > 0) c.wr = static_cast<int>(wr);
   c.lean = lean != 0 ? 1 : 0;
+  TORCH_CHECK(fqk::skinny_has_instance(16, c.nt, c.wr, c.lean != 0), "fq::w4a16: no ", c.lean ? "lean " : "",
+              "instance (nt, wr) = (", c.nt, ", ", c.wr, ") of the W4A16 kernel (M=", M, ", K=", K, ", N=", N,
+              "; docs/kernels.md lists them)");
   auto stream = at::cuda::getCurrentCUDAStream();
   const bool pdl = use_pdl(x);
   run_skinny(x, a.M, a.N, c, [&](fqk::SkinnyCfg cc, int* ws, int* ctr) {

@@ -285,6 +285,16 @@ def test_wgmma_split_k_refuses_bad_splits(rng):
         _cfg(a, delta, wq, s, b, 8, 4, 2, 1, 128, 2)  # clusters do not split
 
 
+def test_a_small_m_configuration_without_an_instance_is_named():
+    """An explicit (nt, wr) with no template instance is refused naming it, not as a CUDA error."""
+    a, delta, w, wq, s, b = _gemm_inputs(torch.Generator().manual_seed(3), 16, 256, 128, 4)
+    with pytest.raises(RuntimeError, match=r"no lean instance \(nt, wr\) = \(3, 2\)"):
+        _cfg(a, delta, wq, s, b, 4, 9, 3, 2, 1)
+    x = torch.randn(40, 256).to(torch.bfloat16).to(DEV)
+    with pytest.raises(RuntimeError, match=r"no lean instance \(nt, wr\) = \(8, 4\)"):
+        torch.ops.fq.w4a16_cfg(x, wq.to(DEV), s.to(DEV), b.to(DEV), 8, 1, 4, 1)
+
+
 @pytest.mark.parametrize("bits", [4, 8])
 @pytest.mark.parametrize("wgm,wgn,bn", [(2, 1, 256), (2, 1, 128), (1, 2, 128)])
 def test_wgmma_cluster_paths(rng, bits, wgm, wgn, bn):
