@@ -3,13 +3,13 @@
 # (tools/device/fetch_wheels.sh) and a build (kernels/build.sh --arch sm_90) carried:
 #   FQ_COMMIT=<hash> tools/device/lease.sh [SECONDS]       (default 560)
 # 1. the smoke run and the GPU tests (kernels/tools/device_session.sh test);
-# 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 41 and 50 first, then
+# 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 50 and 41 first, then
 #    the W4A16 modulation GEMVs (tools/device/tune_dispatch.sh -> tuning.json);
 # 3. with the time left, the policies' compiled BF16 and FQ W4A4 arms, run with that table
 #    (tools/device/policy_bench.sh; POLICIES, default "groot_n17 pi05").
 # 4. (PARTS with "bench") the kernel benchmark's main table with that table installed.
-# PARTS (default "tests sweep policy") picks the parts, SWEEP_MS (default "41 50") the token counts
-# swept; TABLE names a dispatch table to start from (the sweep merges into a copy of it).
+# PARTS (default "tests sweep policy") picks the parts, SWEEP_MS (default "50 41") the token counts
+# swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to start from (the sweep merges into a copy of it).
 # Everything is written under $WORK (default /tmp/fq_lease) and packed into $OUT/lease.tgz every
 # 10 s, so a call cut short still brings back what it measured. Back on the workstation,
 # tools/device/collect_lease.py lease.tgz --commit <hash> [--ship-table] files it under results/bench.
@@ -35,8 +35,12 @@ if [[ "$parts" == *" tests "* ]]; then
 fi
 table="$WORK/tuning.json"
 [[ -n "${TABLE:-}" && -s "$TABLE" ]] && cp "$TABLE" "$table"
-ms="${SWEEP_MS:-41 50}"
-part=$(( $(left) / (3 * $(wc -w <<<"$ms")) )); [[ $part -gt 80 ]] && part=80
+# token counts most needed first (pi0.5's expert, then GR00T's DiT); a short lease drops them from
+# the end until each of its sweep parts keeps 30 s
+read -ra msa <<<"${SWEEP_MS:-50 41}"
+while (( ${#msa[@]} > 1 && $(left) / (3 * ${#msa[@]}) < 30 )); do unset 'msa[-1]'; done
+ms="${msa[*]}"
+part=$(( $(left) / (3 * ${#msa[@]}) )); [[ $part -gt 80 ]] && part=80
 if [[ "$parts" == *" sweep "* && $part -ge 30 ]]; then
   OUT="$WORK" SKIP_KINDS="$(cat "$WORK/skip_kinds" 2>/dev/null)" PART_S=$part MS="$ms" tools/device/tune_dispatch.sh "$table"
   # the W4A16 modulation GEMVs (a few seconds of configurations) where the policies keep time enough
