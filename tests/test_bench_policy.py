@@ -9,12 +9,14 @@ FQ_NAMES = ["void fqk::prologue_kernel<__nv_bfloat16, 4>(__nv_bfloat16 const*, f
             "void fqk::skinny_kernel<(fqk::Mode)2, __nv_bfloat16>(fqk::GemmArgs, int, int*, int*)",
             "void fqk::wgmma_kernel<4, 1, 2, 128>(fqk::GemmArgs, CUtensorMap, CUtensorMap)"]
 GEMM_NAMES = ["sm90_xmma_gemm_bf16bf16_bf16f32_f32_tn_n_tilesize128x128x64_warpgroupsize1x1x1_execute_segment_k_off",
+              "nvjet_tst_64x8_64x16_4x1_v_bz_TNT",
               "void cutlass::Kernel2<cutlass_80_wmma_tensorop_bf16_s161616gemm_bf16_16x16_128x1_tn_align8>(Params)",
               "void gemv2T_kernel_val<int, int, __nv_bfloat16, __nv_bfloat16, float, 128, 16, 4, 4, false>(...)"]
 ATTENTION_NAMES = ["void pytorch_flash::flash_fwd_kernel<Flash_fwd_kernel_traits<64, 128, 64, 4>>(Flash_fwd_params)",
                    "fmha_cutlassF_bf16_aligned_64x64_rf_sm80(PyTorchMemEffAttention::AttentionKernel<bf16>::Params)",
                    "void at::native::(anonymous namespace)::cunn_SoftMaxForward<4, float, float, float>(...)"]
 OTHER_NAMES = ["triton_poi_fused_add_mul_0", "triton_poi_fused_gelu_mul_prologue_slice_view_9",
+               "triton_poi_fused_silu_w4a16_linear_3",  # Inductor names a producer after the op it feeds
                "Memcpy HtoD (Pageable -> Device)",
                "void at::native::vectorized_elementwise_kernel<4, at::native::CUDAFunctor_add<float>>(...)"]
 

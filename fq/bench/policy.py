@@ -115,15 +115,16 @@ def compile_model(model, targets, mode: str, backend: str = "inductor") -> None:
 # --------------------------------------------------------------------------------------------
 
 _MISSING = object()
-FQ_KERNEL_NAMES = ("prologue_kernel", "skinny_kernel", "wgmma_kernel", "w4a16")
+FQ_KERNEL_NAMES = ("prologue_kernel", "skinny_kernel", "wgmma_kernel")  # the W4A16 GEMV is a skinny_kernel
 # first match wins: fq before float GEMM (fq kernel signatures name GemmArgs), attention before
 # float GEMM (memory-efficient attention kernels are CUTLASS kernels). The fq kernels live in the
 # fqk namespace; Inductor names its Triton kernels after the nodes they fuse, so an elementwise
 # kernel that reads a prologue's or a GEMM's output can be called "...fused_..._prologue_..."
-# and must not count as an fq kernel (nor as a prologue launch).
+# and must not count as an fq kernel (nor as a prologue launch); the same holds for an op's name
+# ("..._fused_silu_w4a16_linear_..." is the float kernel that feeds the W4A16 GEMV).
 KERNEL_CATEGORIES = (("fq_kernels", ("fqk::",) + FQ_KERNEL_NAMES),
                      ("attention", ("flash", "attention", "softmax", "sdpa", "fmha")),
-                     ("float_gemm", ("gemm", "gemv", "cutlass", "xmma", "sm90")))
+                     ("float_gemm", ("gemm", "gemv", "cutlass", "xmma", "sm90", "nvjet", "splitkreduce")))
 
 
 def target_name(path: str, method: str) -> str:
@@ -265,7 +266,8 @@ def profile_kernels(fn, device: torch.device, trace: Path | None = None) -> dict
     with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
         fn()
         torch.cuda.synchronize(device)
-    events = [e for e in prof.events() if e.device_type == DeviceType.CUDA]
+    # GPU-side user annotations are ranges over kernels, not kernels
+    events = [e for e in prof.events() if e.device_type == DeviceType.CUDA and not e.is_user_annotation]
     if not events:
         raise RuntimeError("torch.profiler recorded no CUDA kernels")
     out = summarize_kernels([(e.name, e.time_range.elapsed_us()) for e in events])
@@ -439,6 +441,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["fused_weight_only_sites"] = sum(isinstance(m, SiteWeightOnly) for m in model.modules())
                 if dev.type == "cuda":  # which measured dispatch entries the kernels hold (fq/kernel_tuning)
                     from .. import kernels
+                    kernels.load()  # installs the tables; no kernel has run yet in this arm
                     rec["dispatch_table"] = kernels.tuning_state()
                 # correctness gate: at every quantized linear of one observation-to-action call,
                 # the kernel path against the reference path of the same quantized policy on the

@@ -571,7 +571,7 @@ def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
     got, names = _compiled_and_profiled(f, x)
     for a, b in zip(got, eager):
         assert torch.equal(a, b)
-    assert sum("prologue" in n for n in names) == 1, [n for n in names if "fq" in n]
+    assert sum("prologue_kernel" in n for n in names) == 1, [n for n in names if "fq" in n]
 
 
 @pytest.mark.parametrize("bits", [4, 8])
@@ -600,9 +600,10 @@ def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bi
     got, names = _compiled_and_profiled(f, x)
     for a, b in zip(got, separate):
         assert torch.equal(a, b)
-    fq_names = [n for n in names if "fqk" in n or "prologue" in n]
-    assert sum("prologue" in n for n in names) == 1, fq_names
-    assert sum("prologue" not in n for n in fq_names) == 1, fq_names
+    # fq kernels by their namespace only: Inductor names a float kernel after the op it feeds
+    fq_names = [n for n in names if "fqk::" in n]
+    assert sum("prologue_kernel" in n for n in fq_names) == 1, fq_names
+    assert sum("prologue_kernel" not in n for n in fq_names) == 1, fq_names
 
 
 def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(rng):
@@ -632,5 +633,5 @@ def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(
     got, names = _compiled_and_profiled(f, temb)
     for a, b in zip(got, separate):
         assert torch.equal(a, b)
-    fq_names = [n for n in names if "fqk" in n or "w4a16" in n.lower()]
+    fq_names = [n for n in names if "fqk::" in n]  # not "..._fused_relu_w4a16_linear_..." (a float kernel)
     assert len(fq_names) == 1, fq_names

@@ -21,7 +21,9 @@ WORK="${WORK:-/tmp/fq_lease}"
 mkdir -p "$OUT" "$WORK"
 t0=$(date +%s)
 left() { echo $(( budget - ($(date +%s) - t0) )); }
-pack() { tar czf "$WORK.tgz" -C "$WORK" . 2>/dev/null && mv "$WORK.tgz" "$OUT/lease.tgz"; }
+# each packer its own temporary name (a periodic tar still running when the exit trap packs must
+# not write into the same file), renamed within $OUT
+pack() { local t="$OUT/.lease-$BASHPID.tgz"; tar czf "$t" -C "$WORK" . 2>/dev/null && mv "$t" "$OUT/lease.tgz"; }
 (while sleep 10; do pack; done) &
 packer=$!
 trap 'kill $packer 2>/dev/null; pack' EXIT
