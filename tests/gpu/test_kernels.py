@@ -539,8 +539,11 @@ def test_sweep_refuses_a_configuration_with_wrong_outputs(monkeypatch):
             y[0, 0] = -y[0, 0] if y[0, 0] != 0 else 1.0
         return y
 
+    if {1, 9} & SKIP_KINDS:
+        pytest.skip(f"kinds {sorted({1, 9} & SKIP_KINDS)} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     monkeypatch.setattr(kb, "_linear_cfg", wrong_kind9)
-    recs = kb.run_sweep({"t": (512, 256)}, [16], log=lambda *_: None)
+    # the other kinds the smoke run saw fault stay out, as in the lease's sweep
+    recs = kb.run_sweep({"t": (512, 256)}, [16], log=lambda *_: None, skip_kinds=SKIP_KINDS)
     nine = [r for r in recs if r["kind"] == 9]
     one = [r for r in recs if r["kind"] == 1]
     assert nine and all(r["us"] is None and r["err"].startswith("wrong output: 1 of") for r in nine), nine[:2]
