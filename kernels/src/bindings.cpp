@@ -218,6 +218,13 @@ std::string tuned_row_problem(const int64_t* r) {
   return "";
 }
 
+// An explicit small-M / W4A16 configuration (wbits 4, 8, or 16) must name a template instance.
+void check_skinny_instance(const char* name, int wbits, const fqk::SkinnyCfg& c, int64_t M, int64_t K, int64_t N) {
+  TORCH_CHECK(fqk::skinny_has_instance(wbits, c.nt, c.wr, c.lean != 0), name, ": no ", c.lean ? "lean " : "",
+              "instance (nt, wr) = (", c.nt, ", ", c.wr, ") of the ", wbits == 16 ? "W4A16" : "small-M",
+              " kernel (M=", M, ", K=", K, ", N=", N, "; docs/kernels.md lists them)");
+}
+
 // Replace the table's entries for one device name; returns how many it now holds for it.
 int64_t set_tuning(std::string device, at::IntArrayRef rows) {
   TORCH_CHECK(rows.size() % 9 == 0, "fq::set_tuning: rows must hold 9 integers each, got ", rows.size());
@@ -397,9 +404,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     if (p1 > 0) c.wr = static_cast<int>(p1);
     if (p2 > 0) c.split = static_cast<int>(p2);
     c.lean = kind == 9 ? 1 : 0;  // INT4 through the s8 MMA on every architecture
-    TORCH_CHECK(fqk::skinny_has_instance(wb, c.nt, c.wr, c.lean != 0), name, ": no ", c.lean ? "lean " : "",
-                "instance (nt, wr) = (", c.nt, ", ", c.wr, ") of the small-M kernel (M=", M, ", K=", K, ", N=", N,
-                "; docs/kernels.md lists them)");
+    check_skinny_instance(name, wb, c, M, K, N);
     skinny(c, kind == 2 && wbits == 4);
   } else if (kind == 5 || kind == 6 || kind == 8) {
     fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
@@ -497,9 +502,7 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   if (split > 0) c.split = static_cast<int>(split);
   if (wr > 0) c.wr = static_cast<int>(wr);
   c.lean = lean != 0 ? 1 : 0;
-  TORCH_CHECK(fqk::skinny_has_instance(16, c.nt, c.wr, c.lean != 0), "fq::w4a16: no ", c.lean ? "lean " : "",
-              "instance (nt, wr) = (", c.nt, ", ", c.wr, ") of the W4A16 kernel (M=", M, ", K=", K, ", N=", N,
-              "; docs/kernels.md lists them)");
+  check_skinny_instance("fq::w4a16", 16, c, M, K, N);
   auto stream = at::cuda::getCurrentCUDAStream();
   const bool pdl = use_pdl(x);
   run_skinny(x, a.M, a.N, c, [&](fqk::SkinnyCfg cc, int* ws, int* ctr) {

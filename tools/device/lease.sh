@@ -9,7 +9,8 @@
 #    (tools/device/policy_bench.sh; POLICIES, default "groot_n17 pi05").
 # 4. (PARTS with "bench") the kernel benchmark's main table with that table installed.
 # PARTS (default "tests sweep policy") picks the parts, SWEEP_MS (default "50 41") the token counts
-# swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to start from (the sweep merges into a copy of it).
+# swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to
+# start from (the sweep merges into a copy of it).
 # Everything is written under $WORK (default /tmp/fq_lease) and packed into $OUT/lease.tgz every
 # 10 s, so a call cut short still brings back what it measured. Back on the workstation,
 # tools/device/collect_lease.py lease.tgz --commit <hash> [--ship-table] files it under results/bench.
