@@ -3,6 +3,7 @@
 A test module sets ``ADAPTER`` (the adapter class) and ``N_CAL``, ``N_HELD``, ``RESERVOIR``, then
 imports these fixtures by name; each module gets its own tiny policy, sites and statistics.
 """
+import copy
 import types
 
 import pytest
@@ -10,7 +11,7 @@ import torch
 
 from fq.adapters.base import LoadedPolicy
 from fq.checkpoint import load_quantized, model_fingerprint, save_quantized
-from fq.model import calibrate
+from fq.model import calibrate, quantize_model
 from fq.presets import load_preset
 from fq.qlinear import QuantLinear, WeightOnlyLinear, fuse_site_gemms
 
@@ -49,6 +50,48 @@ def stats(request, adapter, policy, specs):
 @pytest.fixture(scope="module")
 def reference(adapter, policy):
     return adapter.heldout_outputs(policy, None)
+
+
+@pytest.fixture(scope="module")
+def quantized(policy, specs, stats):
+    """``quantized(preset_name) -> (model, sites)``: a copy of the tiny policy quantized with the
+    reference backend, once per module and preset."""
+    done = {}
+
+    def get(name):
+        if name not in done:
+            model = copy.deepcopy(policy.model)
+            done[name] = (model, quantize_model(model, specs, stats, load_preset(name).config_for,
+                                                backend="reference"))
+        return done[name]
+    return get
+
+
+def expected_bits(preset_name: str, spec) -> str:
+    """The precision the presets give a site, written out from the paper's preset definitions
+    (not read from the preset files): AdaLN/adaRMS modulation weight-only INT4; everything W8A8
+    under fq_w8a8; the language model's o/down projections W8A8 under fq_w4a4_od8; else W4A4."""
+    if spec.role == "adaln":
+        return "W4A16"
+    if preset_name == "fq_w8a8" or (preset_name == "fq_w4a4_od8" and spec.group == "language"
+                                    and spec.role in ("o", "down")):
+        return "W8A8"
+    return "W4A4"
+
+
+def check_build_summary(model, sites, specs, preset_name):
+    """The build summary of a quantized tiny policy lists every site once, with its channels,
+    consumers, positive spreads and the preset's precision; every consumer became a quantized
+    module."""
+    rows = {r["site"]: r for r in (qs.summary() for qs in sites)}
+    assert set(rows) == {s.name for s in specs}, "the build summary lists every site"
+    for s in specs:
+        r = rows[s.name]
+        assert r["channels"] == s.channels and r["consumers"] == s.consumers, s.name
+        assert r["spread_per_tensor"] > 0 and r["spread_per_token"] > 0, s.name
+        assert r["bits"] == expected_bits(preset_name, s), (preset_name, s.name, r["bits"])
+    assert sum(isinstance(m, (QuantLinear, WeightOnlyLinear)) for m in model.modules()) == sum(
+        len(s.consumers) for s in specs)
 
 
 def fuse_into_deployment_layout(model, sites) -> int:

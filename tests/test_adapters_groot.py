@@ -25,14 +25,14 @@ from fq.adapters.groot import GrootN17Adapter, groot_n17_sites
 from fq.adapters.registry import get_adapter
 from fq.checkpoint import model_fingerprint
 from fq.fidelity import fidelity_metrics
-from fq.model import calibrate, fold_model, quantize_model
+from fq.model import calibrate, fold_model
 from fq.policies import GROOT_TINY, CheckpointLoadError, build_groot_n17, save_checkpoint
 from fq.policies.runtime import PolicyDataError
 from fq.presets import load_preset
-from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
+from fq.qlinear import FoldedLinear
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
-from adapter_fixtures import Float64Torch, check_deployment_layout_save_reload
+from adapter_fixtures import Float64Torch, check_build_summary, check_deployment_layout_save_reload, quantized  # noqa: F401
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = GROOT_TINY
@@ -193,36 +193,14 @@ def test_fold_only_matches_the_float_policy_float64(monkeypatch):
 
 # ------------------------------------------------------------------------------ presets
 
-_quantized = {}
-
-
-def _quantize(policy, specs, stats, name):
-    if name not in _quantized:
-        model = copy.deepcopy(policy.model)
-        sites = quantize_model(model, specs, stats, load_preset(name).config_for, backend="reference")
-        _quantized[name] = (model, sites)
-    return _quantized[name]
-
-
-def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs, stats, reference):
+def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs, quantized, reference):
     results = {}
     for name in ("fq_w4a4", "fq_w4a4_od8", "fq_w8a8", "ablation_mismatched_fold"):
-        model, sites = _quantize(policy, specs, stats, name)
+        model, sites = quantized(name)
         out = _outputs(adapter, policy, model)
         assert torch.isfinite(out).all(), name
         results[name] = fidelity_metrics(reference, out)
-        rows = {r["site"]: r for r in (qs.summary() for qs in sites)}
-        assert set(rows) == {s.name for s in specs}, "the build summary lists every site"
-        for s in specs:
-            r = rows[s.name]
-            assert r["channels"] == s.channels and r["consumers"] == s.consumers
-            assert r["spread_per_tensor"] > 0 and r["spread_per_token"] > 0
-            want = "W4A16" if s.role == "adaln" else (
-                "W8A8" if name == "fq_w8a8" or (name == "fq_w4a4_od8" and s.group == "language"
-                                                and s.role in ("o", "down")) else "W4A4")
-            assert r["bits"] == want, (name, s.name, r["bits"])
-        q = [m for m in model.modules() if isinstance(m, (QuantLinear, WeightOnlyLinear))]
-        assert len(q) == sum(len(s.consumers) for s in specs)
+        check_build_summary(model, sites, specs, name)
         if name == "fq_w4a4":
             searched = [qs for qs in sites if qs.clip_errors]
             assert {qs.name for qs in searched} == {s.name for s in specs if s.group == "language"}
@@ -235,11 +213,11 @@ def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs
     assert min(v["min_cosine"] for v in results.values()) > 0.99
 
 
-def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, specs, stats, tmp_path):
+def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, quantized, tmp_path):
     """Also through the deployment layout: one GEMM per multi-consumer site and one stacked
     W4A16 GEMV for the AdaLN site (fuse_site_gemms) give the same actions, a checkpoint saved
     from it reloads to them, and fusing the reloaded model keeps them."""
-    model, sites = _quantize(policy, specs, stats, "fq_w4a4")
+    model, sites = quantized("fq_w4a4")
     check_deployment_layout_save_reload(adapter, policy, model, sites, "fq_w4a4", tmp_path)
 
 

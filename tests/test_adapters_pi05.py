@@ -23,13 +23,13 @@ from fq.adapters.base import LoadedPolicy
 from fq.adapters.pi05 import BACKBONE, EXPERT, PI05Adapter, pi05_sites
 from fq.adapters.registry import get_adapter
 from fq.fidelity import fidelity_metrics
-from fq.model import calibrate, fold_model, quantize_model
+from fq.model import calibrate, fold_model
 from fq.policies import PI05_TINY, CheckpointLoadError, build_pi05, save_checkpoint
 from fq.presets import load_preset
-from fq.qlinear import FoldedLinear, QuantLinear, WeightOnlyLinear
+from fq.qlinear import FoldedLinear
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
-from adapter_fixtures import Float64Torch, check_deployment_layout_save_reload
+from adapter_fixtures import Float64Torch, check_build_summary, check_deployment_layout_save_reload, quantized  # noqa: F401
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = PI05_TINY
@@ -205,34 +205,14 @@ def test_a_one_plus_w_gain_absorbed_as_w_would_break_the_fold(adapter, policy, s
 
 # ------------------------------------------------------------------------------ presets
 
-_quantized = {}
-
-
-def _quantize(policy, specs, stats, name):
-    if name not in _quantized:
-        model = copy.deepcopy(policy.model)
-        _quantized[name] = (model, quantize_model(model, specs, stats, load_preset(name).config_for,
-                                                  backend="reference"))
-    return _quantized[name]
-
-
-def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs, stats, reference):
+def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs, quantized, reference):
     results = {}
     for name in ("fq_w4a4", "fq_w4a4_od8", "fq_w8a8", "ablation_mismatched_fold"):
-        model, sites = _quantize(policy, specs, stats, name)
+        model, sites = quantized(name)
         out = _outputs(adapter, policy, model)
         assert torch.isfinite(out).all(), name
         results[name] = fidelity_metrics(reference, out)
-        rows = {r["site"]: r for r in (qs.summary() for qs in sites)}
-        assert set(rows) == {s.name for s in specs}
-        for s in specs:
-            want = "W4A16" if s.role == "adaln" else (
-                "W8A8" if name == "fq_w8a8" or (name == "fq_w4a4_od8" and s.group == "language"
-                                                and s.role in ("o", "down")) else "W4A4")
-            assert rows[s.name]["bits"] == want, (name, s.name)
-            assert rows[s.name]["spread_per_tensor"] > 0
-        assert sum(isinstance(m, (QuantLinear, WeightOnlyLinear)) for m in model.modules()) == sum(
-            len(s.consumers) for s in specs)
+        check_build_summary(model, sites, specs, name)
         # pi0.5 reads q_proj.weight.dtype of the first layer on every call: still the float dtype
         assert model.get_submodule(f"{BACKBONE}.layers.0.self_attn.q_proj").weight.dtype == torch.float32
     print("\npi0.5 tiny, 8 held-out observations: " + ", ".join(
@@ -243,11 +223,11 @@ def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs
     assert results["fq_w8a8"]["min_cosine"] > 0.999 and fq["min_cosine"] > 0.98
 
 
-def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, specs, stats, tmp_path):
+def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, quantized, tmp_path):
     """Also through the deployment layout: one GEMM per multi-consumer site and one stacked
     W4A16 GEMV for the AdaLN site (fuse_site_gemms) give the same actions, a checkpoint saved
     from it reloads to them, and fusing the reloaded model keeps them."""
-    model, sites = _quantize(policy, specs, stats, "fq_w4a4")
+    model, sites = quantized("fq_w4a4")
     check_deployment_layout_save_reload(adapter, policy, model, sites, "fq_w4a4", tmp_path)
 
 
