@@ -2,15 +2,16 @@
 
     python tools/device/collect_lease.py LEASE.tgz --commit HASH [--date YYYY-MM-DD] [--ship-table]
 
-Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself
-does not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log, each
-sweep's JSON sweep-m<M>-<device>-<date>.json (the W4A16 one sweep-w4a16-...), the dispatch table tuning-<device>-<date>.json,
-the kernel and policy benchmark JSONs keep their own names; the policy logs and the Chrome traces
-of the profiled calls get device and date (trace-<policy>-<arm>-<device>-<date>.json.gz). A name already taken gets a letter
-(b, c, ...), so nothing recorded before is overwritten. --ship-table also installs the table as
-fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a
-table already shipped for the same device (later entries replace earlier ones of the same shape).
-Prints what it filed; a JSON that does not name the commit gets it added under "commit".
+Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself does
+not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log, each sweep's
+JSON and log sweep-m<M>-<device>-<date>.json/.log (the W4A16 ones sweep-w4a16-...), the dispatch
+table tuning-<device>-<date>.json, the kernel and policy benchmark JSONs keep their own names; the
+policy logs and the Chrome traces of the profiled calls get device and date
+(trace-<policy>-<arm>-<device>-<date>.json.gz). A name already taken gets a letter (b, c, ...), so
+nothing recorded before is overwritten. --ship-table also installs the table as
+fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a table
+already shipped for the same device (later entries replace earlier ones of the same shape). Prints
+what it filed; a JSON that does not name the commit gets it added under "commit".
 """
 from __future__ import annotations
 
@@ -95,6 +96,11 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             if m and d.is_dir():
                 for j in sorted(d.glob("*.json")):
                     print_sweep(put(j, f"sweep-{m.group(1)}-{slug}-{date}.json", json_commit=True))
+            # the sweep's log keeps a line per measured record: all that a sweep cut short
+            # before it wrote its JSON leaves
+            m = re.fullmatch(r"sweep-(m\d+|w4a16)\.log", d.name)
+            if m and d.is_file():
+                put(d, f"sweep-{m.group(1)}-{slug}-{date}.log")
         table = work / "tuning.json"
         if table.is_file():
             tdev, _ = read_tuning(table)  # a malformed table stops here, naming the entry
