@@ -378,3 +378,55 @@ def test_gpu_timeline_counts_overlaps_once_and_finds_the_idle_gaps():
     assert hand["gaps"] == 2 and [x["ms"] for x in hand["top_gaps"]] == pytest.approx([0.080, 0.010])
     assert hand["top_gaps"][0]["at_ms"] == pytest.approx(0.040)
     assert gpu_timeline([])["busy_ms"] == 0.0
+
+
+def test_kernel_profile_times_from_a_cuda_only_pass_and_traces_in_a_second(monkeypatch, tmp_path):
+    """profile_kernels takes kernel times and the idle time from a call profiled with CUDA
+    activity only; the Chrome trace (CPU operators too) comes from a second call, whose own
+    timeline is kept apart. torch.profiler is replaced by a stand-in whose CPU-recording pass
+    spreads the same kernels further apart, as the slower dispatch does."""
+    import types
+
+    import torch.profiler as tp
+    from torch.autograd import DeviceType
+
+    import fq.bench.policy as bp
+
+    passes, exported = [], []
+
+    def event(name, a, b, dev=DeviceType.CUDA, annotation=False):
+        return types.SimpleNamespace(name=name, device_type=dev, is_user_annotation=annotation,
+                                     time_range=types.SimpleNamespace(start=a, end=b, elapsed_us=lambda: b - a))
+
+    class FakeProfile:
+        def __init__(self, activities):
+            self.cpu = tp.ProfilerActivity.CPU in activities
+            passes.append(sorted(str(a) for a in activities))
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def events(self):
+            stretch = 3 if self.cpu else 1  # the CPU-recording pass: longer gaps between kernels
+            return [event("fqk::prologue_kernel<8>", 0, 4), event("nvjet_tst_64x8", 4 + 6 * stretch, 14 + 6 * stretch),
+                    event("annotation", 0, 30, annotation=True), event("aten::mm", 0, 2, dev=DeviceType.CPU)]
+
+        def export_chrome_trace(self, path):
+            exported.append((path, self.cpu))
+
+    monkeypatch.setattr(tp, "profile", FakeProfile)
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    calls = []
+    out = bp.profile_kernels(lambda: calls.append(1), torch.device("cuda"), trace=tmp_path / "t.json.gz")
+    assert len(calls) == 2 and passes[0] == [str(tp.ProfilerActivity.CUDA)] and len(passes[1]) == 2
+    assert out["timeline"]["idle_ms"] == pytest.approx(0.006) and out["timeline"]["busy_ms"] == pytest.approx(0.014)
+    assert out["ms"]["fq_kernels"] == pytest.approx(0.004) and out["ms"]["float_gemm"] == pytest.approx(0.010)
+    assert out["launches"]["fq_kernels"] == 1 and out["prologue_launches"] == 1 and out["total_ms"] == pytest.approx(0.014)
+    assert out["timeline_cpu_profiled"]["idle_ms"] == pytest.approx(0.018)
+    assert exported == [(str(tmp_path / "t.json.gz"), True)] and out["trace"] == "t.json.gz"
+    passes.clear()
+    out = bp.profile_kernels(lambda: calls.append(1), torch.device("cuda"))
+    assert len(passes) == 1 and "timeline_cpu_profiled" not in out and "trace" not in out

@@ -257,22 +257,35 @@ def gpu_timeline(intervals, top_n: int = 5) -> dict:
             "top_gaps": [{"ms": g / 1e3, "at_ms": (t - iv[0][0]) / 1e3} for g, t in top]}
 
 
-def profile_kernels(fn, device: torch.device, trace: Path | None = None) -> dict:
-    """One call under torch.profiler: CUDA kernel time by :func:`kernel_category` (memcpy and
-    memset count as other), and the GPU's busy and idle time over the call (:func:`gpu_timeline`).
-    ``trace``: also write the profiler's Chrome trace there (gzip), for a timeline viewer."""
+def _profiled_kernels(fn, device: torch.device, activities):
+    """One call of ``fn`` under torch.profiler with ``activities``: (the profiler, its CUDA kernel
+    events). GPU-side user annotations are ranges over kernels, not kernels, and are left out."""
     from torch.autograd import DeviceType
-    from torch.profiler import ProfilerActivity, profile
-    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+    from torch.profiler import profile
+    with profile(activities=activities) as prof:
         fn()
         torch.cuda.synchronize(device)
-    # GPU-side user annotations are ranges over kernels, not kernels
     events = [e for e in prof.events() if e.device_type == DeviceType.CUDA and not e.is_user_annotation]
     if not events:
         raise RuntimeError("torch.profiler recorded no CUDA kernels")
+    return prof, events
+
+
+def profile_kernels(fn, device: torch.device, trace: Path | None = None) -> dict:
+    """CUDA kernel time of one call by :func:`kernel_category` (memcpy and memset count as other),
+    and the GPU's busy and idle time over the call (:func:`gpu_timeline`), from a call profiled
+    with CUDA activity only: recording the CPU's operators as well slows each dispatch, so the GPU
+    would wait longer between kernels and the idle time would come out too high.
+    ``trace``: a second call, profiled with the CPU's operators too, writes the profiler's Chrome
+    trace there (gzip), for a timeline viewer; its timeline is kept as ``timeline_cpu_profiled``,
+    which shows how much that recording adds."""
+    from torch.profiler import ProfilerActivity
+    _, events = _profiled_kernels(fn, device, [ProfilerActivity.CUDA])
     out = summarize_kernels([(e.name, e.time_range.elapsed_us()) for e in events])
     out["timeline"] = gpu_timeline([(e.time_range.start, e.time_range.end) for e in events])
     if trace is not None:  # a name ending in .gz: the profiler gzips it
+        prof, traced = _profiled_kernels(fn, device, [ProfilerActivity.CPU, ProfilerActivity.CUDA])
+        out["timeline_cpu_profiled"] = gpu_timeline([(e.time_range.start, e.time_range.end) for e in traced])
         trace.parent.mkdir(parents=True, exist_ok=True)
         prof.export_chrome_trace(str(trace))
         out["trace"] = trace.name
