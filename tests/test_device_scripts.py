@@ -1,0 +1,73 @@
+"""tools/device/policy_bench.sh, run here with a stand-in ``python3`` on PATH: the dispatch-table
+handling before the policies run (no GPU needed; the scripts are bash)."""
+import os
+import stat
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# kernels.load() fails when FQ_KERNEL_TUNING names a file starting with "bad" (a refused table),
+# or, for every table setting, when NO_BUILD is set and no build marker exists; the bench records
+# the FQ_KERNEL_TUNING it ran with.
+STAND_IN = r'''#!/usr/bin/env bash
+if [[ "$1" == "-m" && "$2" == "pip" ]]; then exit 0; fi
+if [[ "$1" == "-c" ]]; then
+  if [[ -n "${NO_BUILD:-}" && ! -e "$OUT/built" ]]; then echo "OSError: libfq_kernels.so: not found" >&2; exit 1; fi
+  if [[ "$(basename "${FQ_KERNEL_TUNING:-}")" == bad* ]]; then
+    echo "fq.kernels.KernelTuningError: ${FQ_KERNEL_TUNING}: entry 3: no instance" >&2; exit 1
+  fi
+  exit 0
+fi
+if [[ "$1" == "-m" && "$2" == "fq.bench" ]]; then echo "${FQ_KERNEL_TUNING-unset}" >> "$OUT/bench-tables"; fi
+exit 0
+'''
+
+
+@pytest.fixture
+def sandbox(tmp_path):
+    """A copy of the script in a tree of its own, kernels/build.sh a stand-in that marks a build."""
+    tree = tmp_path / "tree"
+    (tree / "tools" / "device").mkdir(parents=True)
+    (tree / "kernels").mkdir()
+    (tree / ".whl").mkdir()
+    script = (ROOT / "tools" / "device" / "policy_bench.sh").read_text()
+    (tree / "tools" / "device" / "policy_bench.sh").write_text(script)
+    (tree / "kernels" / "build.sh").write_text('#!/usr/bin/env bash\ntouch "$OUT/built"\n')
+    bindir = tmp_path / "bin"
+    bindir.mkdir()
+    (bindir / "python3").write_text(STAND_IN)
+    for p in (tree / "kernels" / "build.sh", bindir / "python3"):
+        p.chmod(p.stat().st_mode | stat.S_IEXEC)
+    return tree, bindir, tmp_path / "out"
+
+
+def _run(sandbox, **env):
+    tree, bindir, out = sandbox
+    e = {k: v for k, v in os.environ.items() if k != "FQ_KERNEL_TUNING"}
+    e.update(PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", OUT=str(out), SHAPES="0", BUDGET_S="100", **env)
+    r = subprocess.run(["bash", "tools/device/policy_bench.sh", "pi05"], cwd=tree, env=e, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    return r.stdout, (out / "bench-tables").read_text().split(), (out / "built").exists()
+
+
+def test_a_refused_table_runs_the_policies_without_it_and_says_so(sandbox, tmp_path):
+    stdout, tables, built = _run(sandbox, FQ_KERNEL_TUNING=str(tmp_path / "bad.json"))
+    assert tables == ["off"] and not built  # a refused table is no reason to rebuild
+    assert "bad.json refused" in stdout and "entry 3: no instance" in stdout and "heuristic dispatch" in stdout
+
+
+def test_an_accepted_table_is_kept(sandbox, tmp_path):
+    stdout, tables, built = _run(sandbox, FQ_KERNEL_TUNING=str(tmp_path / "good.json"))
+    assert tables == [str(tmp_path / "good.json")] and not built and "refused" not in stdout
+
+
+def test_a_build_that_does_not_load_is_rebuilt_then_the_table_checked(sandbox, tmp_path):
+    stdout, tables, built = _run(sandbox, NO_BUILD="1", FQ_KERNEL_TUNING=str(tmp_path / "bad.json"))
+    assert built and "build rc=0" in stdout and tables == ["off"] and "bad.json refused" in stdout
+    (sandbox[2] / "bench-tables").unlink()
+    stdout, tables, built = _run(sandbox)  # built now; no table named: the shipped ones, accepted
+    assert tables == ["unset"] and "refused" not in stdout and "build rc" not in stdout
