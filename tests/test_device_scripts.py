@@ -28,13 +28,13 @@ exit 0
 
 @pytest.fixture
 def sandbox(tmp_path):
-    """A copy of the script in a tree of its own, kernels/build.sh a stand-in that marks a build."""
+    """A copy of the script (and the helpers it sources) in a tree of its own, kernels/build.sh a stand-in that marks a build."""
     tree = tmp_path / "tree"
     (tree / "tools" / "device").mkdir(parents=True)
     (tree / "kernels").mkdir()
     (tree / ".whl").mkdir()
-    script = (ROOT / "tools" / "device" / "policy_bench.sh").read_text()
-    (tree / "tools" / "device" / "policy_bench.sh").write_text(script)
+    for name in ("policy_bench.sh", "tuning.sh"):
+        (tree / "tools" / "device" / name).write_text((ROOT / "tools" / "device" / name).read_text())
     (tree / "kernels" / "build.sh").write_text('#!/usr/bin/env bash\ntouch "$OUT/built"\n')
     bindir = tmp_path / "bin"
     bindir.mkdir()

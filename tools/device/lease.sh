@@ -51,13 +51,9 @@ if [[ "$parts" == *" sweep "* && $part -ge 30 ]]; then
 fi
 echo "sweeps done at $(( $(date +%s) - t0 ))s"
 # the swept table where the extension accepts it (a refused one would fail every later part)
-if [[ -s "$table" ]]; then
-  if FQ_KERNEL_TUNING="$table" python3 -c "from fq import kernels; kernels.load()" >"$WORK/tuning-load.log" 2>&1; then
-    export FQ_KERNEL_TUNING="$table"
-  else
-    echo "the swept table is refused (tuning-load.log: $(tail -1 "$WORK/tuning-load.log")); later parts run without it"
-  fi
-fi
+[[ -s "$table" ]] && export FQ_KERNEL_TUNING="$table"
+source tools/device/tuning.sh
+accept_tuning "$WORK/tuning-load.log"
 if [[ "$parts" == *" bench "* && $(left) -ge 60 ]]; then
   timeout $(( $(left) - 10 )) python3 -m fq.bench kernels --out "$WORK" --skip-kinds "$(cat "$WORK/skip_kinds" 2>/dev/null)" \
     > "$WORK/bench.log" 2>&1

@@ -19,19 +19,14 @@ export TORCHINDUCTOR_CACHE_DIR="$PWD/.device/inductor" TRITON_CACHE_DIR="$PWD/.d
 t0=$(date +%s)
 # A carried build is used if it loads here (same torch); otherwise build for the GPU present.
 # The build is probed without dispatch tables: a table the extension refuses is no reason to rebuild.
-probe() { python3 -c "from fq import kernels; kernels.load()"; }
-if ! FQ_KERNEL_TUNING=off probe >"$OUT/load.log" 2>&1; then
+source "$(dirname "${BASH_SOURCE[0]}")/tuning.sh"
+if ! FQ_KERNEL_TUNING=off kernels_load >"$OUT/load.log" 2>&1; then
   kernels/build.sh --jobs "$(nproc)" >"$OUT/build.log" 2>&1
   echo "build rc=$? $(( $(date +%s) - t0 ))s"
-  FQ_KERNEL_TUNING=off probe >>"$OUT/load.log" 2>&1 || echo "the kernels do not load (load.log: $(tail -1 "$OUT/load.log"))"
+  FQ_KERNEL_TUNING=off kernels_load >>"$OUT/load.log" 2>&1 || echo "the kernels do not load (load.log: $(tail -1 "$OUT/load.log"))"
 fi
-# A refused dispatch table (FQ_KERNEL_TUNING, or a shipped fq/kernel_tuning/*.json) would fail
-# every arm: run with the heuristic dispatch (no table) instead, and say so.
-if [[ "${FQ_KERNEL_TUNING:-}" != off ]] && FQ_KERNEL_TUNING=off probe >/dev/null 2>&1 && ! probe >"$OUT/tuning.log" 2>&1; then
-  echo "dispatch table ${FQ_KERNEL_TUNING:-fq/kernel_tuning} refused (tuning.log: $(tail -1 "$OUT/tuning.log"));" \
-       "the policies run with the heuristic dispatch"
-  export FQ_KERNEL_TUNING=off
-fi
+# a refused dispatch table (FQ_KERNEL_TUNING, or a shipped fq/kernel_tuning/*.json) would fail every arm
+accept_tuning "$OUT/tuning.log"
 ARMS="${ARMS:-eager_bf16,compiled_bf16,fq_w8a8,fq_w4a4,fq_w4a4_od8}"
 BUDGET_S="${BUDGET_S:-540}"
 policies=("$@")
