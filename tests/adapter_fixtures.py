@@ -11,7 +11,7 @@ import torch
 
 from fq.adapters.base import LoadedPolicy
 from fq.checkpoint import load_quantized, model_fingerprint, save_quantized
-from fq.model import calibrate, quantize_model
+from fq.model import calibrate, fold_model, quantize_model
 from fq.presets import load_preset
 from fq.qlinear import QuantLinear, WeightOnlyLinear, fuse_site_gemms
 
@@ -65,6 +65,20 @@ def quantized(policy, specs, stats):
                                                 backend="reference"))
         return done[name]
     return get
+
+
+def fold_only_max_diff(adapter, policy, reservoir) -> float:
+    """Calibrate ``policy`` (already in its test dtype), fold it with the fq_w4a4 preset (no
+    rounding) and return the largest |held-out output - the unfolded policy's|."""
+    specs = adapter.sites(policy)
+    stats = calibrate(policy.model, specs, adapter.run(policy), adapter.calibration_batches(policy, None),
+                      reservoir=reservoir)
+    ref = adapter.heldout_outputs(policy, None)
+    folded = copy.deepcopy(policy.model)
+    fold_model(folded, specs, stats, load_preset("fq_w4a4").config_for)
+    out = adapter.heldout_outputs(LoadedPolicy(folded, policy.source_id, None, policy.handle), None)
+    assert out.dtype == ref.dtype == next(policy.model.parameters()).dtype
+    return (out - ref).abs().max().item()
 
 
 def expected_bits(preset_name: str, spec) -> str:

@@ -29,7 +29,7 @@ from fq.presets import load_preset
 from fq.qlinear import FoldedLinear
 
 from adapter_fixtures import _one_thread, adapter, policy, reference, specs, stats  # noqa: F401
-from adapter_fixtures import Float64Torch, check_build_summary, check_deployment_layout_save_reload, quantized  # noqa: F401
+from adapter_fixtures import Float64Torch, check_build_summary, check_deployment_layout_save_reload, fold_only_max_diff, quantized  # noqa: F401
 
 N_CAL, N_HELD, RESERVOIR = 8, 8, 64
 S = PI05_TINY
@@ -183,14 +183,8 @@ def test_fold_only_matches_the_float_policy_float64(monkeypatch):
     adapter = PI05Adapter(calibration_count=4, heldout_count=4)
     policy = adapter.load("tiny")
     policy.model.to(torch.float64)
-    specs = adapter.sites(policy)
-    stats = calibrate(policy.model, specs, adapter.run(policy), adapter.calibration_batches(policy, None),
-                      reservoir=RESERVOIR)
-    ref = adapter.heldout_outputs(policy, None)
-    assert ref.dtype == torch.float64
-    folded = copy.deepcopy(policy.model)
-    fold_model(folded, specs, stats, load_preset("fq_w4a4").config_for)
-    diff = (_outputs(adapter, policy, folded) - ref).abs().max().item()
+    assert {p.dtype for p in policy.model.parameters()} == {torch.float64}
+    diff = fold_only_max_diff(adapter, policy, RESERVOIR)
     print(f"\npi0.5 tiny fold-only max |diff| float64: {diff:.3g}")
     assert diff <= 1e-10
 
