@@ -191,6 +191,13 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
         dev, rows = read_tuning(f)
         per_device.setdefault(dev, []).extend(rows)
         where.setdefault(dev, []).extend(f"{f}: configs[{i}]" for i in range(len(rows)))
+    for dev, rows in per_device.items():  # one entry per shape: two would leave the choice to file order
+        first: dict[tuple[int, ...], int] = {}
+        for i, r in enumerate(rows):
+            j = first.setdefault(r[:4], i)
+            if j != i:
+                raise KernelTuningError(f"{where[dev][i]}: a second entry for device {dev!r}, bits {r[0]}, M {r[1]}, "
+                                        f"K {r[2]}, N {r[3]} (the first is {where[dev][j]})")
     if not hasattr(torch.ops.fq, "set_tuning"):
         if per_device:
             raise KernelUnavailableError(f"the fq kernels at {_state['path']} predate the dispatch table "
@@ -198,19 +205,20 @@ def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
         _state["tuning_ok"] = True
         return {}
     with _lock:
-        installed = {}
-        for dev in set(_state.get("tuned", {})) | set(per_device):
+        installed, before = {}, dict(_state.get("tuned_rows", {}))
+        for dev in sorted(set(before) | set(per_device)):
             rows = per_device.get(dev, [])
-            # the extension keeps one entry per key (the last): count what it holds, not the rows
             try:
                 n = int(torch.ops.fq.set_tuning(dev, [v for r in rows for v in r]))
             except RuntimeError as ex:  # the extension names the row; say which file and entry it is
+                for done in installed:  # the devices replaced before this one get their tables back
+                    torch.ops.fq.set_tuning(done, [v for r in before.get(done, []) for v in r])
                 m = re.search(r"set_tuning: row (\d+)", str(ex))
                 at = where[dev][int(m.group(1))] if m else ", ".join(map(str, files))
                 raise KernelTuningError(f"{at}: {str(ex).splitlines()[0]}") from None
-            if rows:
-                installed[dev] = n
-        _state["tuned"] = installed
+            installed[dev] = n
+        _state["tuned"] = {dev: n for dev, n in installed.items() if per_device.get(dev)}
+        _state["tuned_rows"] = {dev: rows for dev, rows in per_device.items() if rows}
         # named relative to the checkout (results must not carry this machine's paths)
         _state["tuning_files"] = [str(Path(f).resolve().relative_to(REPO)) if Path(f).resolve().is_relative_to(REPO)
                                   else Path(f).name for f in files]

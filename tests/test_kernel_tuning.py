@@ -162,8 +162,9 @@ def test_sweep_point_times_only_what_the_check_passes(monkeypatch):
 
 @pytest.fixture
 def fake_extension(tmp_path, monkeypatch):
-    """fq.kernels with a stand-in extension: load_library does nothing and ``set_tuning`` keeps the
-    last entry of each key, as the C++ table does; a fresh module state."""
+    """fq.kernels with a stand-in extension: load_library does nothing and ``set_tuning`` replaces
+    a device's table, refusing (as the C++ check does, naming the row) an entry with nt = 99; a
+    fresh module state."""
     lib = tmp_path / "libfq_kernels.so"
     lib.write_bytes(b"")
     monkeypatch.setenv("FQ_KERNELS_LIB", str(lib))
@@ -175,6 +176,9 @@ def fake_extension(tmp_path, monkeypatch):
 
     def set_tuning(dev, flat):
         rows = [tuple(flat[i:i + 9]) for i in range(0, len(flat), 9)]
+        for i, r in enumerate(rows):
+            if r[5] == 99:
+                raise RuntimeError(f"fq::set_tuning: row {i} (bits {r[0]}): no such (nt, wr) instance\nC++ trace")
         tables[dev] = {r[:4]: r[4:] for r in rows}
         return len(tables[dev])
 
@@ -191,8 +195,7 @@ def test_a_bad_table_fails_every_load_until_it_is_fixed(tmp_path, monkeypatch, f
             kernels.load()
     good = tmp_path / "good.json"
     good.write_text(json.dumps({"device": DEV, "configs": [
-        {"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 1, "p": [8, 2, 1]},
-        {"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 9, "p": [6, 2, 1]}]}))  # same key: the last one counts
+        {"bits": 4, "M": 41, "K": 1536, "N": 1536, "kind": 9, "p": [6, 2, 1]}]}))
     monkeypatch.setenv("FQ_KERNEL_TUNING", str(good))
     kernels.load()
     assert fake_extension[DEV] == {(4, 41, 1536, 1536): (9, 6, 2, 1, 0)}
@@ -215,3 +218,41 @@ def test_a_later_sweep_where_the_heuristic_wins_drops_the_entry(tmp_path):
     doc = kb.write_tuning(f, kb.tuning_from_sweep(later), DEV, {"date": "d2"}, swept=kb.swept_keys(later))
     assert [e["N"] for e in doc["configs"]] == [6144]
     assert doc["measured"][-1]["swept"] == [[4, 41, 1536, 1536]]
+
+
+def _table(path, device, *entries):
+    path.write_text(json.dumps({"device": device, "configs": [
+        {"bits": 4, "M": m, "K": 1536, "N": 1536, "kind": 1, "p": [nt, 2, 1]} for m, nt in entries]}))
+    return path
+
+
+def test_two_entries_for_one_shape_are_refused_naming_both(tmp_path, fake_extension):
+    """Within a file or across files: which one ran would depend on the order the files are read."""
+    a = _table(tmp_path / "a.json", DEV, (41, 8))
+    b = _table(tmp_path / "b.json", DEV, (16, 2), (41, 6))
+    c = _table(tmp_path / "c.json", DEV, (41, 8), (41, 6))
+    for files, second, first in (([a, b], f"{b}: configs[1]", f"{a}: configs[0]"),
+                                 ([c], f"{c}: configs[1]", f"{c}: configs[0]")):
+        with pytest.raises(KernelTuningError) as ex:
+            kernels.install_tuning(files)
+        msg = str(ex.value)
+        assert msg.startswith(f"{second}: a second entry") and msg.endswith(f"(the first is {first})"), msg
+        assert "bits 4, M 41, K 1536, N 1536" in msg, msg
+    assert fake_extension == {}  # nothing installed
+    # another device may hold the same shape
+    assert kernels.install_tuning([a, _table(tmp_path / "d.json", "NVIDIA H200", (41, 6))]) == \
+        {DEV: 1, "NVIDIA H200": 1}
+
+
+def test_a_refused_table_leaves_every_device_as_it_was(tmp_path, fake_extension):
+    """A row the extension refuses for one device restores the devices replaced before it."""
+    h100, h200 = _table(tmp_path / "h100.json", DEV, (41, 8)), _table(tmp_path / "h200.json", "NVIDIA H200", (16, 2))
+    assert kernels.install_tuning([h100, h200]) == {DEV: 1, "NVIDIA H200": 1}
+    held = {d: dict(t) for d, t in fake_extension.items()}
+    newer = _table(tmp_path / "h100-new.json", DEV, (41, 6), (50, 8))
+    bad = _table(tmp_path / "h200-bad.json", "NVIDIA H200", (16, 2), (32, 99))
+    with pytest.raises(KernelTuningError, match=r"h200-bad.json: configs\[1\]: fq::set_tuning: row 1"):
+        kernels.install_tuning([newer, bad])  # the H100 table is replaced first (devices in name order)
+    assert fake_extension == held
+    assert kernels.tuning_state()["entries"] == {DEV: 1, "NVIDIA H200": 1}
+    assert kernels.install_tuning([]) == {} and all(not t for t in fake_extension.values())

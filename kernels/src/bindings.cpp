@@ -206,6 +206,17 @@ std::string tuned_row_problem(const int64_t* r) {
     if (p3 != 0) return "a split of the wgmma kind only";
     if (!fqk::skinny_resident_has_instance(static_cast<int>(p0), static_cast<int>(p1)))
       return "no such (nt, wr) instance of the resident kernel";
+    // M and K are exact in a row: the tokens and the padded K must fit its shared memory, as
+    // linear_impl checks before each launch (else every call at this shape would fail)
+    fqk::SkinnyCfg c{};
+    c.nt = static_cast<int>(p0);
+    c.wr = static_cast<int>(p1);
+    c.split = static_cast<int>(p2);
+    c.stages = kind == 8 ? 1 : 0;
+    const int64_t Kp = (K + 31) / 32 * 32;  // the binding pads K to 32 before the launch
+    if (r[1] > 8 * p0 || Kp > (1 << 20) ||
+        !fqk::skinny_resident_fits(static_cast<int>(r[1]), static_cast<int>(Kp), static_cast<int>(bits), c))
+      return "the resident kernel cannot hold M tokens (at most 8 nt) and K's codes in shared memory";
     return "";
   }
   // kinds 3, 4, 7: wgmma, p = wgm, wgn, bn; p3 the split

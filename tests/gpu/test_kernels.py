@@ -503,6 +503,9 @@ def test_dispatch_table_w4a16_entry_is_taken(rng, tmp_path):
     ({"bits": 4, "M": 16, "K": 1024, "N": 512, "kind": 3, "p": [2, 2, 64]}, "no such wgmma tile"),
     ({"bits": 8, "M": 16, "K": 1024, "N": 512, "kind": 4, "p": [2, 1, 256], "split": 2}, "no such wgmma tile"),
     ({"bits": 8, "M": 16, "K": 1024, "N": 512, "kind": 5, "p": [4, 4, 0]}, "resident kernel"),
+    # an instance that exists, at a shape it cannot hold (every call would fail): refused at install
+    ({"bits": 4, "M": 40, "K": 1024, "N": 512, "kind": 5, "p": [4, 2, 0]}, "cannot hold M tokens"),
+    ({"bits": 8, "M": 64, "K": 16384, "N": 512, "kind": 8, "p": [8, 2, 0]}, "cannot hold M tokens"),
 ])
 def test_dispatch_table_refuses_a_configuration_without_an_instance(tmp_path, entry, says):
     """The extension checks every entry against the launchers' own instance lists when the table
