@@ -64,6 +64,29 @@ def test_kernel_categories():
     assert len(summarize_kernels(kernels, calls=2, top_n=2)["top"]) == 2
 
 
+def test_component_table_lays_the_profiled_gemm_launches_against_the_cpu_count():
+    """A fused site whose consumers each ran the whole stacked GEMM (unmerged calls) shows as
+    more fq GEMM launches than the model's own count, and the table says so."""
+    from fq.bench.policy import FQ_KERNEL_NAMES, component_table, gemm_launch_check, summarize_kernels
+    prologue, gemm = (n for n in FQ_NAMES if "prologue_kernel" in n), (n for n in FQ_NAMES if "prologue" not in n)
+    prologue, gemm = next(prologue), next(gemm)
+    assert "prologue_kernel" in FQ_KERNEL_NAMES
+
+    def arm(gemms):  # one call: 2 prologues, `gemms` fq GEMMs, one float GEMM
+        k = summarize_kernels([(prologue, 3.0)] * 2 + [(gemm, 9.0)] * gemms + [(GEMM_NAMES[0], 5.0)])
+        return {"kernels": k, "gemm_shapes": [{"op": "w4a4", "M": 50, "K": 1024, "N": 2560, "launches": 1},
+                                              {"op": "w4a16", "M": 1, "K": 1024, "N": 3072, "launches": 2}]}
+    merged, unmerged = arm(3), arm(5)
+    assert gemm_launch_check(merged) == (3, 3) and gemm_launch_check(unmerged) == (5, 3)
+    assert gemm_launch_check({"kernels": merged["kernels"]}) is None
+    lines = component_table({"arms": {"compiled_bf16": {"kernels": summarize_kernels([(GEMM_NAMES[0], 5.0)])},
+                                      "fq_w4a4": merged, "fq_w8a8": unmerged}})
+    row = next(line for line in lines if "fq GEMM launches (CPU)" in line)
+    assert row.split()[-4:] == ["3", "(3)", "5", "(3)"], row
+    warned = [line for line in lines if "counted on the CPU" in line]
+    assert len(warned) == 1 and warned[0].startswith("fq_w8a8: 5 fq GEMM launches") and "not merged" in warned[0]
+
+
 @pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
 def test_compile_targets_exist_on_tiny(policy):
     adapter, model = _tiny(policy)

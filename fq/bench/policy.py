@@ -576,6 +576,17 @@ def _cell(ms: float | None, calls: float | None = None) -> str:
     return f"{ms:9.2f}" + (f" x{calls:<5.3g}" if calls is not None else " " * 7)
 
 
+def gemm_launch_check(rec: dict) -> tuple[float, int] | None:
+    """(fq GEMM launches per call in the kernel profile, the quantized GEMM launches
+    :func:`quantized_gemm_shapes` counted on the CPU) for an fq arm with both, else None. The
+    profile's are its fq kernels less the prologues; more than the CPU count means calls the
+    compiled graphs did not merge (each consumer of a fused site running the whole stacked GEMM)."""
+    if "kernels" not in rec or "gemm_shapes" not in rec:
+        return None
+    k = rec["kernels"]
+    return k["launches"]["fq_kernels"] - k["prologue_launches"], sum(g["launches"] for g in rec["gemm_shapes"])
+
+
 def component_table(result: dict) -> list[str]:
     """Per compile target, ms per observation and calls per observation for every arm (then the
     rest of the call); on CUDA, kernel ms per category and fq prologue launches per call."""
@@ -602,6 +613,14 @@ def component_table(result: dict) -> list[str]:
                       None if c == "total" else r["kernels"]["launches"][c]) for r in arms.values()))
         lines.append(f"{'  fq prologue launches':{w}s} " + " ".join(
             f"{r['kernels']['prologue_launches']:16.0f}" if "kernels" in r else _cell(None) for r in arms.values()))
+        counts = {a: gemm_launch_check(r) for a, r in arms.items()}
+        if any(c is not None for c in counts.values()):
+            lines.append(f"{'  fq GEMM launches (CPU)':{w}s} " + " ".join(
+                _cell(None) if c is None else f"{f'{c[0]:.0f} ({c[1]})':>16s}" for c in counts.values()))
+            for a, c in counts.items():
+                if c is not None and abs(c[0] - c[1]) > 0.01 * c[1]:
+                    lines.append(f"{a}: {c[0]:.0f} fq GEMM launches per call, {c[1]} counted on the CPU from the "
+                                 f"model (gemm_shapes): {'stacked GEMMs not merged?' if c[0] > c[1] else 'some not run?'}")
     for a, r in arms.items():
         if "components_error" in r:
             lines.append(f"{a}: profiling failed: {r['components_error'][:200]}")

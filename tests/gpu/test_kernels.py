@@ -612,12 +612,22 @@ def test_fused_site_gemm_matches_per_consumer_kernels_eager_and_compiled(rng, bi
     assert sum("prologue_kernel" not in n for n in fq_names) == 1, fq_names
 
 
-def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(rng):
+@pytest.fixture
+def heuristic_dispatch():
+    """No measured dispatch table for the test (the shipped one back after it)."""
+    kernels.install_tuning([])
+    yield
+    kernels.install_tuning()
+
+
+def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(rng, heuristic_dispatch):
     """fuse_site_gemms on a weight-only (AdaLN) site: one stacked W4A16 GEMV gives each consumer
     the same bits as its own launch (at M <= 8 and K < 4096 the automatic choice has no split-K
     whatever N, so the stacked width changes no sum), eagerly and under torch.compile (CUDA
     graphs), where the site is one launch per call even when every consumer recomputes its
-    input from a shared one, as GR00T's blocks do with silu(temb)."""
+    input from a shared one, as GR00T's blocks do with silu(temb). With the heuristic dispatch:
+    a measured table may give the stacked and the own-rows widths different CTAs or splits, and
+    W4A16's float sums then round differently."""
     from fq.qlinear import WeightOnlyLinear, fuse_site_gemms
     d = 1536
     mods = [WeightOnlyLinear(f"blk{i}.norm1.linear", torch.randint(-7, 8, (n, d), generator=rng, dtype=torch.int8),
