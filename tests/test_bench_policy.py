@@ -127,6 +127,37 @@ def test_timed_targets_count_calls_and_restore(policy):
     assert torch.equal(sample_actions(model, obs, noise), ref)
 
 
+def test_compile_model_guards_tensors_only_skips_the_module_attribute_guards():
+    """guards="tensors": a compiled target no longer re-checks a module's Python attributes at
+    each call (the fq modules hold several per site), so changing one after compiling is not
+    seen; the default keeps every guard and recompiles."""
+    from torch._dynamo.utils import counters
+
+    from fq.bench.policy import compile_model
+
+    class Scaled(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lin, self.k = torch.nn.Linear(4, 4), 2
+
+        def forward(self, x):
+            return self.lin(x) * self.k
+    x = torch.randn(3, 4)
+    for guards, seen in (("all", True), ("tensors", False)):
+        m = Scaled()
+        ref = m(x)
+        torch._dynamo.reset()
+        counters.clear()
+        compile_model(m, (("", "forward"),), "default", backend="eager", guards=guards)
+        torch.testing.assert_close(m.forward(x), ref)
+        m.k = 3
+        out = m.forward(x)
+        assert torch.allclose(out, ref * 1.5) is seen, guards
+        assert (counters["stats"]["unique_graphs"] == 2) is seen, (guards, dict(counters["stats"]))
+    with pytest.raises(ValueError, match="guards must be one of all, tensors"):
+        compile_model(Scaled(), (("", "forward"),), "default", backend="eager", guards="none")
+
+
 def _compile_check(policy, backend):
     from torch._dynamo.utils import counters
 

@@ -102,12 +102,25 @@ def fast_build_preset(name: str):
     return replace(p, overrides=ovs, name=p.name + "+fastbuild")
 
 
-def compile_model(model, targets, mode: str, backend: str = "inductor") -> None:
+GUARDS = ("all", "tensors")
+
+
+def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:
     """Wrap each (submodule path, method) the adapter names with torch.compile (``backend``
-    passed through: "eager" traces with dynamo only, for fast checks)."""
+    passed through: "eager" traces with dynamo only, for fast checks). ``guards``: "all" keeps
+    Dynamo's guards; "tensors" keeps only those on tensors (``torch.compiler.keep_tensor_guards_unsafe``:
+    no re-check of module attributes and globals at every call, so nothing may change them after
+    compiling). Every compiled arm of a run gets the same setting."""
+    if guards not in GUARDS:
+        raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+    kw: dict = {"mode": mode}
+    if guards == "tensors":  # torch.compile takes a mode or options: the mode's options, plus the filter
+        from torch._inductor import list_mode_options
+        opts = dict(list_mode_options(mode)) if backend == "inductor" else {}
+        kw = {"options": {**opts, "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe}}
     for path, method in targets:
         mod = model.get_submodule(path) if path else model
-        setattr(mod, method, torch.compile(getattr(mod, method), mode=mode, backend=backend, dynamic=False))
+        setattr(mod, method, torch.compile(getattr(mod, method), backend=backend, dynamic=False, **kw))
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,7 +402,8 @@ def _load(adapter, size, device, dtype, seed):
 def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda", seed: int = 0,
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
         compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
-        fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None) -> dict:
+        fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None,
+        guards: str = "all") -> dict:
     """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
@@ -397,7 +411,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     its vision tower and projector in float32). ``compile_scope``: "components" compiles the
     adapter's ``compile_targets``; "whole" its ``compile_targets_whole`` (fewer, larger graphs:
     no eager code between them, longer compiles). ``trace_dir``: the kernel profile of each arm
-    also writes its Chrome trace there (``trace-<policy>-<arm>.json.gz``)."""
+    also writes its Chrome trace there (``trace-<policy>-<arm>.json.gz``). ``guards``: see
+    :func:`compile_model` (the same for every compiled arm)."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import SiteWeightOnly, fuse_site_gemms, kernel_reference_agreement, set_backend
@@ -420,6 +435,9 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     precision_before = torch.get_float32_matmul_precision()
     result["float32_matmul_precision"] = fp32_matmul
     result["compile_scope"] = compile_scope
+    if guards not in GUARDS:
+        raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+    result["guards"] = guards
     result["compile_targets"] = [target_name(p, m) for p, m in targets]
     for arm in arms:
         if arm not in ARMS:
@@ -471,7 +489,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["prepared"] = adapter.latency_prepare(model)
             torch.set_float32_matmul_precision(fp32_matmul)
             if arm != "eager_bf16" and compile_mode != "none":
-                compile_model(model, targets, compile_mode, compile_backend)
+                compile_model(model, targets, compile_mode, compile_backend, guards)
                 rec["compile_mode"] = compile_mode
                 rec["compile_backend"] = compile_backend
             if dev.type == "cuda":
@@ -545,7 +563,9 @@ def _gate_cell(g: dict) -> str:
 
 def table(result: dict) -> str:
     """The arms table, then the component breakdown (:func:`component_table`)."""
-    lines = [f"{result['policy']} ({result['size']}) on {result['device']}, {result['date']}, commit {result['commit']}",
+    guards = "" if result.get("guards", "all") == "all" else f", Dynamo guards: {result['guards']} only"
+    lines = [f"{result['policy']} ({result['size']}) on {result['device']}, {result['date']}, commit {result['commit']}"
+             f"{guards}",
              f"{'arm':14s} {'median ms':>10s} {'p10':>8s} {'p90':>8s} {'x eager':>8s} {'x comp':>8s} {'proj MB':>9s} "
              f"{'peak MiB':>9s} {'build s':>8s} {'1st s':>7s}  gate"]
     for a, r in result["arms"].items():
@@ -642,6 +662,9 @@ def main(argv=None) -> int:
     p.add_argument("--compile-scope", default="components", choices=["components", "whole"],
                    help="compile the adapter's per-component targets, or its whole-call targets")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend ('eager': dynamo only)")
+    p.add_argument("--guards", default="all", choices=GUARDS,
+                   help="Dynamo guards of every compiled arm: all, or tensors only (no per-call re-check of "
+                        "module attributes: the fq modules add guards per site)")
     p.add_argument("--profile-calls", type=int, default=5,
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
@@ -649,6 +672,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
-        fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope,
+        fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope, guards=a.guards,
         profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None)
     return 0

@@ -119,12 +119,16 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
                 else:  # the heuristic is as fast wherever this device was swept: no table to ship
                     shipped.unlink()
                     print(f"not shipped: no entry beats the heuristic on {dev} ({shipped.name} removed)")
-        for j in sorted(work.glob("kernels-*.json")) + sorted((work / "policy").glob("policy-*.json")):
+        for j in sorted(work.glob("kernels-*.json")):
             put(j, j.name, json_commit=True)
-        for t in sorted((work / "policy").glob("trace-*.json.gz")):  # Chrome traces of profiled calls
-            put(t, f"{t.name[:-len('.json.gz')]}-{slug}-{date}.json.gz")
-        for log in sorted((work / "policy").glob("policy-*.log")):
-            put(log, f"{log.stem}-{slug}-{date}.log")
+        # the policy runs: as the protocol says, and (lease.sh part "guards") with tensor guards only
+        for sub, tag in (("policy", ""), ("policy-guards", "-guards")):
+            for j in sorted((work / sub).glob("policy-*.json")):
+                put(j, f"{j.stem}{tag}.json", json_commit=True)
+            for t in sorted((work / sub).glob("trace-*.json.gz")):  # Chrome traces of profiled calls
+                put(t, f"{t.name[:-len('.json.gz')]}-{slug}-{date}{tag}.json.gz")
+            for log in sorted((work / sub).glob("policy-*.log")):
+                put(log, f"{log.stem}-{slug}-{date}{tag}.log")
         for log in ("bench.log", "smoke.log"):
             if (work / log).is_file():
                 put(work / log, f"{Path(log).stem}-{slug}-{date}.log")
