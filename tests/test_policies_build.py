@@ -139,6 +139,28 @@ def test_actions_shape_and_shared_noise(models, family):
         sample_actions(model, obs, noise[:, :-1])
 
 
+@pytest.mark.parametrize("family", sorted(BUILDERS))
+def test_sample_actions_puts_a_training_model_in_eval_mode_and_does_not_walk_an_eval_one(models, family,
+                                                                                        monkeypatch):
+    """eval() visits every module (about 4 ms per call for the full pi0.5 on a workstation CPU,
+    at the start of each timed call while the GPU waits): done once, not at every call."""
+    model = models[family]
+    obs, noise = make_observation(model, batch=1, seed=0), make_noise(model, batch=1, seed=0)
+    model.train()
+    first = sample_actions(model, obs, noise)
+    assert not any(m.training for m in model.modules())
+    walked = []
+    real = nn.Module.train
+
+    def train(self, mode=True):
+        walked.append(self)
+        return real(self, mode)
+    monkeypatch.setattr(nn.Module, "train", train)
+    assert torch.equal(sample_actions(model, obs, noise), first)
+    # lerobot's PI05Policy.predict_action_chunk calls self.eval() itself; GR00T's get_action does not
+    assert sum(m is model for m in walked) == (1 if family == "pi05" else 0), len(walked)
+
+
 def test_groot_noise_injection_is_the_native_path(models):
     """The RTC-prefix injection equals lerobot's own sampling when fed the noise it would draw."""
     model = models["groot_n17"]

@@ -679,10 +679,12 @@ def sample_actions(
     normalized and padded as the model emits it (4 denoising steps); ``action_dim`` slices it.
 
     ``noise=None`` runs the native sampling (the model draws its own noise from torch's RNG).
-    Same obs + same noise -> bit-identical actions.
+    Same obs + same noise -> bit-identical actions. A model in training mode is put in eval mode
+    (its root's flag decides: a submodule switched back to training by hand stays so).
     """
     family = family_of(model)
-    model.eval()
+    if model.training:  # eval() walks every module: once, not at each call (the latency protocol times this)
+        model.eval()
     if noise is not None:
         expected = noise_shape(model, noise.shape[0])
         if tuple(noise.shape) != expected:
