@@ -46,7 +46,23 @@ def _integer_gemm(owner: nn.Module, codes: torch.Tensor, delta: torch.Tensor, us
     return getattr(kernels, op)(flat, d, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
 
 
-class SitePrologue(nn.Module):
+class _ModeFlagOnly:
+    """train()/eval() for fq's modules, which compute the same in both modes (no dropout, no batch
+    statistics): the flag is set on the module and its children without nn.Module's per-module
+    ``__setattr__``. lerobot's pi0.5 calls ``eval()`` on the whole policy at every call, and it
+    visits a site's shared prologue once per consumer."""
+
+    def train(self, mode: bool = True):
+        if not isinstance(mode, bool):
+            raise ValueError("training mode is expected to be boolean")
+        self.__dict__["training"] = mode
+        for m in self._modules.values():
+            if m is not None:
+                m.train(mode)
+        return self
+
+
+class SitePrologue(_ModeFlagOnly, nn.Module):
     def __init__(self, site: str, transform: Transform, bits: int, clip_ratio: float = 1.0,
                  granularity: str = "token", static_delta: float | None = None, backend: str = "auto"):
         super().__init__()
@@ -177,7 +193,7 @@ class _StackedRows:
             self.bias = stack.bias[n0:n1]
 
 
-class QuantLinear(_StackedRows, nn.Module):
+class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
     """y = s_j delta_t sum_c qW_jc qA_ct + b_j (eq. integer) reading a shared :class:`SitePrologue`."""
 
     def __init__(self, name: str, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None,
@@ -268,7 +284,7 @@ def _register_stacked_weights(owner: nn.Module, consumers: list) -> None:
     owner.register_buffer("bias", bias)
 
 
-class SiteGemm(nn.Module):
+class SiteGemm(_ModeFlagOnly, nn.Module):
     """Eq. (integer) for every consumer of one site in one GEMM: their weight rows stacked, so a
     q/k/v or gate/up site costs one prologue and one GEMM launch instead of one per consumer.
     Each output element is the same integer sum and the same rescale as the consumer's own GEMM,
@@ -330,7 +346,7 @@ def _weight_only_kernel(owner: nn.Module, x: torch.Tensor) -> torch.Tensor:
                                 owner.bias).reshape(*x.shape[:-1], owner.out_features).to(x.dtype)
 
 
-class WeightOnlyLinear(_StackedRows, nn.Module):
+class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
     """W4A16: float activations, y = x (s_j qW_j)^T + b (GR00T and pi0.5 AdaLN/adaRMS modulation).
 
     ``site``: the name of the site this consumer belongs to (its consumers all read one input
@@ -390,7 +406,7 @@ class _Rows:
         self.bias = stack.bias[n0:n1] if stack.with_bias[(n0, n1)] else None
 
 
-class SiteWeightOnly(nn.Module):
+class SiteWeightOnly(_ModeFlagOnly, nn.Module):
     """y = x (s_j qW_j)^T + b (eq. integer's weight-only form) for every weight-only consumer of
     one site at once: their weight rows, scales and biases stacked (zeros where a consumer has no
     bias: exact), so the modulation linears that read one conditioning tensor per denoising step

@@ -217,6 +217,25 @@ def test_presets_run_finite_and_the_mismatched_fold_hurts(adapter, policy, specs
     assert results["fq_w8a8"]["min_cosine"] > 0.999 and fq["min_cosine"] > 0.98
 
 
+def test_train_and_eval_reach_every_module_of_a_fused_quantized_policy(adapter, policy, quantized):
+    """fq's modules set their mode flag without nn.Module's walk (lerobot's pi0.5 calls eval() at
+    every call); train() and eval() still reach every module, shared prologues included."""
+    import copy
+    from fq.qlinear import fuse_site_gemms
+    model = copy.deepcopy(quantized("fq_w4a4")[0])
+    assert fuse_site_gemms(model) > 0
+    model.eval()
+    ref = _outputs(adapter, policy, model)
+    assert model.train() is model and all(m.training for m in model.modules())
+    assert model.eval() is model and not any(m.training for m in model.modules())
+    fq_modules = [m for m in model.modules() if type(m).__module__ == "fq.qlinear"]
+    assert fq_modules and all(m.train(True).training for m in fq_modules)
+    model.train()  # (sample_actions puts it back in eval mode) a round trip changes no output
+    assert torch.equal(_outputs(adapter, policy, model), ref)
+    with pytest.raises(ValueError, match="boolean"):
+        fq_modules[0].train("yes")
+
+
 def test_quantize_save_reload_gives_bit_identical_actions(adapter, policy, quantized, tmp_path):
     """Also through the deployment layout: one GEMM per multi-consumer site and one stacked
     W4A16 GEMV for the AdaLN site (fuse_site_gemms) give the same actions, a checkpoint saved
