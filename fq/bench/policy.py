@@ -105,14 +105,18 @@ def fast_build_preset(name: str):
 GUARDS = ("all", "tensors")
 
 
+def _check_guards(guards: str) -> None:
+    if guards not in GUARDS:
+        raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+
+
 def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:
     """Wrap each (submodule path, method) the adapter names with torch.compile (``backend``
     passed through: "eager" traces with dynamo only, for fast checks). ``guards``: "all" keeps
     Dynamo's guards; "tensors" keeps only those on tensors (``torch.compiler.keep_tensor_guards_unsafe``:
     no re-check of module attributes and globals at every call, so nothing may change them after
     compiling). Every compiled arm of a run gets the same setting."""
-    if guards not in GUARDS:
-        raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+    _check_guards(guards)
     kw: dict = {"mode": mode}
     if guards == "tensors":  # torch.compile takes a mode or options: the mode's options, plus the filter
         from torch._inductor import list_mode_options
@@ -435,8 +439,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     precision_before = torch.get_float32_matmul_precision()
     result["float32_matmul_precision"] = fp32_matmul
     result["compile_scope"] = compile_scope
-    if guards not in GUARDS:
-        raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+    _check_guards(guards)  # before any arm is built
     result["guards"] = guards
     result["compile_targets"] = [target_name(p, m) for p, m in targets]
     for arm in arms:

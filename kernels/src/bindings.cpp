@@ -187,6 +187,20 @@ std::map<TunedKey, TunedCfg>& tuned_table() {
   return t;
 }
 
+// The fast paths need K % 32 == 0 (16-byte rows): linear_impl pads K with zero codes to this.
+int64_t padded_k(int64_t K) { return (K + 31) / 32 * 32; }
+
+// The resident-activation kernels' configuration (kinds 5, 6, 8): 32-row CTAs unless p1 says,
+// kind 8 with the ring twice as deep, p2 CTAs (0: one wave); p0/p1 = 0 keep base's nt/wr.
+fqk::SkinnyCfg resident_cfg(fqk::SkinnyCfg c, int64_t kind, int64_t p0, int64_t p1, int64_t p2) {
+  c.wr = 2;
+  c.stages = kind == 8 ? 1 : 0;
+  if (p0 > 0) c.nt = static_cast<int>(p0);
+  if (p1 > 0) c.wr = static_cast<int>(p1);
+  c.split = static_cast<int>(p2);
+  return c;
+}
+
 // Why a table row (bits, M, K, N, kind, p0, p1, p2, p3) names no launchable configuration, or "":
 // the instance must exist (the launchers' own lists), and a split only where the kind takes one.
 std::string tuned_row_problem(const int64_t* r) {
@@ -208,12 +222,8 @@ std::string tuned_row_problem(const int64_t* r) {
       return "no such (nt, wr) instance of the resident kernel";
     // M and K are exact in a row: the tokens and the padded K must fit its shared memory, as
     // linear_impl checks before each launch (else every call at this shape would fail)
-    fqk::SkinnyCfg c{};
-    c.nt = static_cast<int>(p0);
-    c.wr = static_cast<int>(p1);
-    c.split = static_cast<int>(p2);
-    c.stages = kind == 8 ? 1 : 0;
-    const int64_t Kp = (K + 31) / 32 * 32;  // the binding pads K to 32 before the launch
+    const fqk::SkinnyCfg c = resident_cfg(fqk::SkinnyCfg{}, kind, p0, p1, p2);
+    const int64_t Kp = padded_k(K);
     if (r[1] > 8 * p0 || Kp > (1 << 20) ||
         !fqk::skinny_resident_fits(static_cast<int>(r[1]), static_cast<int>(Kp), static_cast<int>(bits), c))
       return "the resident kernel cannot hold M tokens (at most 8 nt) and K's codes in shared memory";
@@ -365,9 +375,8 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     kind = tc[0]; p0 = tc[1]; p1 = tc[2]; p2 = tc[3]; p3 = tc[4];
   }
   // Fast paths need K % 32 == 0 (16-byte rows); pad with zero codes otherwise (exact, slower).
-  int64_t Kp = K;
-  if (K % 32 != 0) {
-    Kp = (K + 31) / 32 * 32;
+  const int64_t Kp = padded_k(K);
+  if (Kp != K) {
     codes = at::constant_pad_nd(codes, {0, Kp - K}, 0);
     w = at::constant_pad_nd(w, {0, (Kp - K) * wbits / 8}, 0);
   }
@@ -418,12 +427,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     check_skinny_instance(name, wb, c, M, K, N);
     skinny(c, kind == 2 && wbits == 4);
   } else if (kind == 5 || kind == 6 || kind == 8) {
-    fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
-    c.wr = 2;
-    c.stages = kind == 8 ? 1 : 0;
-    if (p0 > 0) c.nt = static_cast<int>(p0);
-    if (p1 > 0) c.wr = static_cast<int>(p1);
-    c.split = static_cast<int>(p2);  // CTAs; 0: as many as fit in one wave
+    const fqk::SkinnyCfg c = resident_cfg(skinny_auto(M, N, Kp, sms, wb), kind, p0, p1, p2);
     TORCH_CHECK(fqk::skinny_resident_fits(g.M, g.K, wb, c), name, ": the resident-activation kernel takes M <= ",
                 c.nt * 8, " and K with its codes in shared memory (M=", M, ", K=", Kp, ", nt=", c.nt, ", wr=", c.wr, ")");
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
@@ -484,9 +488,8 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   }
   Tensor out = at::empty({M, N}, x.options());
   if (M == 0 || N == 0) return out;
-  int64_t Kp = K;
-  if (K % 32 != 0) {
-    Kp = (K + 31) / 32 * 32;
+  const int64_t Kp = padded_k(K);
+  if (Kp != K) {
     x = at::constant_pad_nd(x, {0, Kp - K}, 0);
     w = at::constant_pad_nd(w, {0, (Kp - K) / 2}, 0);
   }
