@@ -516,6 +516,12 @@ Tensor w4a16_impl(const Tensor& x_in, const Tensor& w_in, const Tensor& w_scale_
   if (split > 0) c.split = static_cast<int>(split);
   if (wr > 0) c.wr = static_cast<int>(wr);
   c.lean = lean != 0 ? 1 : 0;
+  // The lean instances stop at 16-token groups (the modulation GEMVs); above 16 tokens the
+  // heuristic's wider group has none, so an unnamed group takes (2, 1) over several M tiles.
+  if (c.lean && nt == 0 && c.nt > 2) {
+    c.nt = 2;
+    if (wr == 0) c.wr = 1;
+  }
   check_skinny_instance("fq::w4a16", 16, c, M, K, N);
   auto stream = at::cuda::getCurrentCUDAStream();
   const bool pdl = use_pdl(x);

@@ -370,6 +370,25 @@ def test_w4a16_configurations_and_lean_issue(rng, m, k, n, split):
         assert torch.equal(y_lean, y), f"nt={nt} wr={wr}: lean differs at {int((y_lean != y).sum())} outputs"
 
 
+
+@pytest.mark.parametrize("m", [17, 41, 64])
+def test_w4a16_lean_with_the_heuristic_group_above_16_tokens(rng, m):
+    """Lean W4A16 with nt and wr left to the heuristic at 17-64 tokens (whose own group has no
+    lean instance) runs the lean (2, 1) instance over several M tiles: bit-identical to the
+    generic kernel of that configuration and within bf16 rounding of the float reference."""
+    k, n = 1536, 1000
+    x = torch.randn(m, k, generator=rng).to(torch.bfloat16)
+    w = torch.randint(-7, 8, (n, k), generator=rng, dtype=torch.int8)
+    s = torch.rand(n, generator=rng) * 1e-2 + 1e-3
+    b = torch.randn(n, generator=rng)
+    args = [t.to(DEV) for t in (x, pack_int4(w), s, b)]
+    y_lean = torch.ops.fq.w4a16_cfg(*args, 0, 1, 0, 1)
+    y = torch.ops.fq.w4a16_cfg(*args, 2, 1, 1, 0)
+    ref = _w4a16_ref(x, w, s, b)
+    err = (y_lean.cpu().float() - ref).abs()
+    assert bool((err <= _w4a16_tol(ref)).all()), f"max err {float(err.max())}"
+    assert torch.equal(y_lean, y), f"lean differs at {int((y_lean != y).sum())} outputs"
+
 def test_cuda_graph_and_compile(rng):
     m, k, n = 32, 2048, 1024
     x = _rand_x(rng, m, k, torch.bfloat16).to(DEV)
