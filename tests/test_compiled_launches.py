@@ -1,0 +1,149 @@
+"""The GPU benchmark's launch check, on the CPU: with stand-ins for fq's kernels (custom ops that
+compute the reference math and count their calls), a compiled fq arm of each tiny policy launches
+exactly the quantized GEMMs ``quantized_gemm_shapes`` counts and one prologue per site input,
+graph breaks included (GR00T's backbone breaks in every decoder layer). A graph break between the
+consumers of a fused site, or a merge pass that stopped merging, would make a stacked GEMM or a
+prologue run once per consumer; here that fails a test instead of a GPU run.
+
+The compiled targets go through aot_autograd with fq's merge pass on the forward graph (what
+Inductor's post-grad pass does in the benchmark), so no code is generated and the check takes
+seconds."""
+import collections
+
+import pytest
+import torch
+
+CALLS: collections.Counter = collections.Counter()
+
+
+@torch.library.custom_op("fqcpu::prologue", mutates_args=())
+def _prologue(x: torch.Tensor, inv_scale: torch.Tensor | None, beta: int, bits: int,
+              clip_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
+    from fq.hadamard import block_fwht
+    from fq.quant import quantize_activations
+    CALLS["prologue"] += 1
+    z = x.float() if inv_scale is None else x.float() * inv_scale
+    if beta:
+        z = block_fwht(z, beta)
+    codes, delta = quantize_activations(z, bits, clip_ratio)
+    return codes, delta.float()
+
+
+@_prologue.register_fake
+def _(x, inv_scale, beta, bits, clip_ratio):
+    return torch.empty_like(x, dtype=torch.int8), x.new_empty(x.shape[:-1], dtype=torch.float32)
+
+
+@torch.library.custom_op("fqcpu::gemm", mutates_args=())
+def _gemm(codes: torch.Tensor, delta: torch.Tensor, w: torch.Tensor, w_scale: torch.Tensor,
+          bias: torch.Tensor | None, bits: int) -> torch.Tensor:
+    from fq.integer import integer_linear
+    from fq.qlinear import unpack_int4
+    CALLS[(f"w{bits}a{bits}", codes.shape[0], codes.shape[1], w.shape[0])] += 1
+    return integer_linear(codes, delta, unpack_int4(w) if bits == 4 else w, w_scale, bias)
+
+
+@_gemm.register_fake
+def _(codes, delta, w, w_scale, bias, bits):
+    return codes.new_empty((codes.shape[0], w.shape[0]), dtype=torch.float32)
+
+
+@torch.library.custom_op("fqcpu::w4a16", mutates_args=())
+def _w4a16(x: torch.Tensor, w: torch.Tensor, w_scale: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    from fq.qlinear import _weight_only_reference
+    CALLS[("w4a16", x.shape[0], x.shape[1], w.shape[0])] += 1
+    return _weight_only_reference(x, w, w_scale, bias, 4)
+
+
+@_w4a16.register_fake
+def _(x, w, w_scale, bias):
+    return x.new_empty((x.shape[0], w.shape[0]))
+
+
+def _flat(op, x, *args):
+    """fq.kernels' entry points flatten the leading token dimensions; so do the stand-ins."""
+    lead = x.shape[:-1]
+    out = op(x.reshape(-1, x.shape[-1]), *args)
+    return out.reshape(*lead, out.shape[-1])
+
+
+@pytest.fixture
+def stand_in_kernels(monkeypatch):
+    """fq.kernels' Python entry points replaced by the counting CPU custom ops above."""
+    from fq import kernels
+
+    def prologue(x, inv_scale, beta, bits, clip_ratio=1.0):
+        lead, k = x.shape[:-1], x.shape[-1]
+        codes, delta = torch.ops.fqcpu.prologue(x.reshape(-1, k), inv_scale, int(beta or 0), int(bits),
+                                                float(clip_ratio))
+        return codes.reshape(*lead, k), delta.reshape(lead)
+
+    def linear(bits):
+        def f(codes, delta, w, w_scale, bias=None, out_dtype=None):
+            return _flat(lambda c, d: torch.ops.fqcpu.gemm(c, d, w, w_scale, bias, bits), codes, delta.reshape(-1))
+        return f
+    monkeypatch.setattr(kernels, "require", lambda *a, **k: None)
+    monkeypatch.setattr(kernels, "prologue", prologue)
+    monkeypatch.setattr(kernels, "w4a4_linear", linear(4))
+    monkeypatch.setattr(kernels, "w8a8_linear", linear(8))
+    monkeypatch.setattr(kernels, "w4a16_linear",
+                        lambda x, w, s, b=None: _flat(lambda v: torch.ops.fqcpu.w4a16(v, w, s, b), x))
+    CALLS.clear()
+    return CALLS
+
+
+def _merging_backend():
+    """aot_autograd whose forward graphs get fq's merge pass, as Inductor's post-grad pass does."""
+    from torch._dynamo.backends.common import aot_autograd
+
+    from fq.compile_passes import merge_identical_pure_calls
+
+    def forward(gm, example_inputs):
+        merge_identical_pure_calls(gm.graph)
+        gm.graph.eliminate_dead_code()
+        gm.recompile()
+        return gm
+    return aot_autograd(fw_compiler=forward)
+
+
+def _gemm_launches(calls) -> dict:
+    return {k: v for k, v in calls.items() if k != "prologue"}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
+def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, stand_in_kernels):
+    from fq.adapters.registry import get_adapter
+    from fq.bench.policy import PRESET_OF, _load, compile_model, fast_build_preset, quantized_gemm_shapes
+    from fq.policies.build import make_noise, make_observation, sample_actions
+    from fq.qlinear import fuse_site_gemms, set_backend
+    from fq.recipe import quantize
+
+    adapter, _ = get_adapter(policy)
+    loaded = _load(adapter, "tiny", "cpu", torch.float32, 0)
+    model = loaded.model
+    obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
+    batches = [make_observation(model, batch=1, seed=100 + i) for i in range(2)]
+    quantize(model, adapter.sites(loaded), lambda b: sample_actions(model, b, make_noise(model, 1, seed=7)),
+             batches, fast_build_preset(PRESET_OF["fq_w4a4"]), backend="reference", seed=0, reservoir=256)
+    assert fuse_site_gemms(model) > 0
+    ref = sample_actions(model, obs, noise)
+    set_backend(model, "kernel")
+    want = collections.Counter()
+    for r in quantized_gemm_shapes(model, lambda: sample_actions(model, obs, noise)):
+        want[(r["op"], r["M"], r["K"], r["N"])] += r["launches"]
+    stand_in_kernels.clear()
+    eager = sample_actions(model, obs, noise)
+    eager_prologues = stand_in_kernels["prologue"]
+    assert eager_prologues > 0
+    torch.testing.assert_close(eager, ref, rtol=0, atol=0)  # the stand-ins compute the reference
+    if hasattr(adapter, "latency_prepare"):
+        adapter.latency_prepare(model)
+    torch._dynamo.reset()
+    compile_model(model, adapter.compile_targets, "default", backend=_merging_backend())
+    sample_actions(model, obs, noise)  # compiles
+    stand_in_kernels.clear()
+    out = sample_actions(model, obs, noise)
+    assert stand_in_kernels["prologue"] == eager_prologues, "a site's prologue ran more than once per input"
+    assert _gemm_launches(stand_in_kernels) == dict(want)
+    torch.testing.assert_close(out, ref, rtol=0, atol=0)
