@@ -111,8 +111,9 @@ def _gemm_launches(calls) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
-def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, stand_in_kernels):
+@pytest.mark.parametrize("policy,arm", [("groot_n17", "fq_w4a4"), ("pi05", "fq_w4a4"), ("groot_n17", "fq_w4a4_od8"),
+                                        ("pi05", "fq_w8a8")])
+def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, stand_in_kernels):
     from fq.adapters.registry import get_adapter
     from fq.bench.policy import PRESET_OF, _load, compile_model, fast_build_preset, quantized_gemm_shapes
     from fq.policies.build import make_noise, make_observation, sample_actions
@@ -125,7 +126,7 @@ def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, stand_in_kerne
     obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
     batches = [make_observation(model, batch=1, seed=100 + i) for i in range(2)]
     quantize(model, adapter.sites(loaded), lambda b: sample_actions(model, b, make_noise(model, 1, seed=7)),
-             batches, fast_build_preset(PRESET_OF["fq_w4a4"]), backend="reference", seed=0, reservoir=256)
+             batches, fast_build_preset(PRESET_OF[arm]), backend="reference", seed=0, reservoir=256)
     assert fuse_site_gemms(model) > 0
     ref = sample_actions(model, obs, noise)
     set_backend(model, "kernel")
@@ -146,4 +147,5 @@ def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, stand_in_kerne
     out = sample_actions(model, obs, noise)
     assert stand_in_kernels["prologue"] == eager_prologues, "a site's prologue ran more than once per input"
     assert _gemm_launches(stand_in_kernels) == dict(want)
+    assert {k[0] for k in want} >= ({"w4a4", "w8a8"} if arm == "fq_w4a4_od8" else {arm[3:]})
     torch.testing.assert_close(out, ref, rtol=0, atol=0)
