@@ -182,7 +182,9 @@ class _StackedRows:
         return self
 
     def view_stacked(self) -> None:
-        """Point this consumer's weight buffers at its rows of the stacked ones; nothing unfused."""
+        """Point this consumer's weight buffers at its rows of the stacked ones; nothing unfused.
+        Its launch plan goes (fusion or a move changes it; the next eager call makes it again)."""
+        self._launch_plan = None
         stack = self._stack
         if stack is None:
             return
@@ -210,6 +212,7 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         self.prologue = prologue
         self._unpacked: torch.Tensor | None = None
         self._op_checked = False
+        self._launch_plan: tuple | None = None
         # Callers that read ``proj.weight.dtype`` / ``.device`` (lerobot's pi0.5 does) see the
         # original compute dtype; the placeholder holds no data and is not saved.
         self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
@@ -236,9 +239,15 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         return codes
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():
+            plan = self._launch_plan
+            if plan is not None and plan[0] == x.device.type:
+                return self._planned_forward(x, plan)
         if x.shape[-1] != self.in_features:
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {self.in_features}")
         codes, delta = self.prologue(x)
+        if not torch.compiler.is_compiling():
+            self._launch_plan = self._make_launch_plan(x)
         out_dtype = x.dtype if x.dtype.is_floating_point else torch.float32
         gemm = self.stacked_gemm
         if gemm is not None:
@@ -246,6 +255,43 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
             return gemm(codes, delta, self.prologue._use_kernel(x), x.dtype)[..., n0:n1].to(out_dtype)
         y = _integer_gemm(self, codes, delta, self.prologue._use_kernel(x), x.dtype, self.codes)
         return y.reshape(*x.shape[:-1], self.out_features).to(out_dtype)
+
+    def _make_launch_plan(self, x: torch.Tensor) -> tuple | None:
+        """The constants of this consumer's kernel path for inputs on x's device type, in one
+        tuple of literals (None on the reference path). Made at each eager call; compiled code
+        reads it as one guarded value instead of the dozen attributes of the consumer, its
+        prologue and its GEMM (Dynamo re-checks every attribute a traced call read at every call,
+        and pi0.5's sampling loop waits for the GPU before each denoising step: docs/latency.md).
+        :func:`set_backend` and fusion drop it, so a compiled call after either traces again."""
+        pro = self.prologue
+        if not pro._use_kernel(x):
+            return None
+        rot = pro.transform.rotation
+        beta = rot.beta if isinstance(rot, BlockHadamard) else 0
+        gemm = self.stacked_gemm
+        owner = gemm if gemm is not None else self
+        n0, n1 = self.columns if gemm is not None else (0, self.out_features)
+        return (x.device.type, self.in_features, int(beta), int(pro.bits), float(pro.clip_ratio),
+                int(owner.bits), int(owner.out_features), int(n0), int(n1), gemm is not None)
+
+    def _planned_forward(self, x: torch.Tensor, plan: tuple) -> torch.Tensor:
+        """The kernel path of :meth:`forward` from its launch plan (inside torch.compile): the
+        same prologue and GEMM calls with the same arguments, so the same bits."""
+        from . import kernels
+        _, k, beta, abits, clip, wbits, n, n0, n1, stacked = plan
+        if x.shape[-1] != k:
+            raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {k}")
+        pro = self.prologue
+        owner = pro._modules["gemm"] if stacked else self
+        lead = x.shape[:-1]
+        codes, delta = kernels.prologue(x.reshape(-1, k), pro.d_in, beta, abits, clip)
+        out = x.dtype if x.dtype in (torch.bfloat16, torch.float16, torch.float32) else None
+        op = kernels.w4a4_linear if wbits == 4 else kernels.w8a8_linear
+        y = op(codes, delta, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
+        y = y.reshape(*lead, n)
+        if stacked:
+            y = y[..., n0:n1]
+        return y.to(x.dtype if x.dtype.is_floating_point else torch.float32)
 
     def reference(self, x: torch.Tensor, quantized: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """This consumer's output by the fq reference path (eq. integer on the reference codes),
@@ -365,6 +411,7 @@ class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         self.bits = bits
         self.backend = backend
         self._op_checked = False
+        self._launch_plan: tuple | None = None
         self._register_weights(codes, scales, bias, bits)
         self.stacked: SiteWeightOnly | None = None
 
@@ -384,8 +431,34 @@ class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
             self._op_checked = True
         return use
 
+    def _make_launch_plan(self, x: torch.Tensor, use_kernel: bool) -> tuple | None:
+        """As :meth:`QuantLinear._make_launch_plan`: the kernel path's constants in one tuple."""
+        if not use_kernel:
+            return None
+        stack = self.stacked_gemv
+        owner = stack if stack is not None else self
+        n0, n1 = self.columns if stack is not None else (0, self.out_features)
+        return (x.device.type, int(owner.in_features), int(owner.out_features), int(n0), int(n1), stack is not None)
+
+    def _planned_forward(self, x: torch.Tensor, plan: tuple) -> torch.Tensor:
+        """The kernel path of :meth:`forward` from its launch plan (inside torch.compile)."""
+        from . import kernels
+        _, k, n, n0, n1, stacked = plan
+        if x.shape[-1] != k:
+            raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {k}")
+        owner = self._modules["stacked"] if stacked else self
+        y = kernels.w4a16_linear(x.reshape(-1, k), owner.weight_codes, owner.weight_scale, owner.bias)
+        y = y.reshape(*x.shape[:-1], n).to(x.dtype)
+        return y[..., n0:n1] if stacked else y
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():
+            plan = self._launch_plan
+            if plan is not None and plan[0] == x.device.type:
+                return self._planned_forward(x, plan)
         use_kernel = self._use_kernel(x)
+        if not torch.compiler.is_compiling():
+            self._launch_plan = self._make_launch_plan(x, use_kernel)
         stack = self.stacked_gemv
         if stack is not None:
             return stack(x, use_kernel, self.columns)
@@ -540,6 +613,8 @@ def set_backend(model: nn.Module, backend: str) -> int:
         raise SiteError(f"backend must be one of {BACKENDS}, got {backend!r}")
     n = 0
     for m in model.modules():
+        if isinstance(m, (QuantLinear, WeightOnlyLinear)):
+            m._launch_plan = None  # made again at the next eager call, for the new backend
         if isinstance(m, (QuantLinear, SiteGemm)):
             m._unpacked = None
         if isinstance(m, SiteWeightOnly):

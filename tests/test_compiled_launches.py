@@ -149,3 +149,85 @@ def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, stand_in_
     assert _gemm_launches(stand_in_kernels) == dict(want)
     assert {k[0] for k in want} >= ({"w4a4", "w8a8"} if arm == "fq_w4a4_od8" else {arm[3:]})
     torch.testing.assert_close(out, ref, rtol=0, atol=0)
+
+
+def _kernel_layer(rng, i):
+    """One layer of a fused two-consumer site (a fold-before diagonal and block Hadamard), an
+    unfused consumer after it and a fused weight-only site, every module on the kernel backend."""
+    from fq.qlinear import QuantLinear, SitePrologue, WeightOnlyLinear, fuse_site_gemms
+    from fq.transforms import BlockHadamard, Transform
+
+    def codes(n, k, q=7):
+        return torch.randint(-q, q + 1, (n, k), generator=rng, dtype=torch.int8)
+
+    def scales(n):
+        return torch.rand(n, generator=rng) * 1e-2 + 1e-3
+    pro = SitePrologue(f"L{i}.gateup", Transform.fold_before(torch.rand(128, generator=rng) + 0.5, BlockHadamard(64)),
+                       4, backend="kernel")
+    down = SitePrologue(f"L{i}.down", Transform.identity(), 8, backend="kernel")
+    layer = torch.nn.ModuleDict({
+        "gate": QuantLinear(f"layers.{i}.gate", codes(48, 128), scales(48), torch.randn(48, generator=rng), 4, pro),
+        "up": QuantLinear(f"layers.{i}.up", codes(48, 128), scales(48), None, 4, pro),
+        "down": QuantLinear(f"layers.{i}.down", codes(128, 48, 127), scales(128), torch.randn(128, generator=rng), 8,
+                            down),
+        "mod0": WeightOnlyLinear(f"layers.{i}.mod0", codes(32, 128), scales(32), torch.randn(32, generator=rng), 4,
+                                 "kernel", site=f"L{i}.mod"),
+        "mod1": WeightOnlyLinear(f"layers.{i}.mod1", codes(16, 128), scales(16), None, 4, "kernel", site=f"L{i}.mod"),
+    })
+    assert fuse_site_gemms(layer) == 2
+    return layer
+
+
+def _layer_forward(layer, x):
+    h = layer["gate"](x) * layer["up"](x)
+    torch._dynamo.graph_break()  # each layer's code one frame, as in transformers' decoder layers
+    y = layer["down"](h)
+    return y, layer["mod0"](x), layer["mod1"](x)
+
+
+def test_compiled_consumers_take_their_launch_plan(rng, stand_in_kernels, monkeypatch):
+    """On the kernel path a consumer's constants reach compiled code as one tuple made at the
+    eager call before (its launch plan; Dynamo re-checks each attribute a traced call read, at
+    every call). The planned calls are the eager ones, bit for bit; two layers of one kind still
+    compile once; switching the backend drops the plans, so the next compiled call traces the
+    reference path again."""
+    from torch._dynamo.utils import counters
+
+    from fq.qlinear import SitePrologue, WeightOnlyLinear, set_backend
+    layers = [_kernel_layer(rng, i) for i in range(2)]
+    x = torch.randn(2, 5, 128, generator=rng)
+    eager = [_layer_forward(layer, x) for layer in layers]
+    plans = [m._launch_plan for layer in layers for m in layer.values()]
+    assert all(p is not None for p in plans) and plans[0] == ("cpu", 128, 64, 4, 1.0, 4, 96, 0, 48, True)
+    originals = {cls: cls._use_kernel for cls in (SitePrologue, WeightOnlyLinear)}
+    for cls in (SitePrologue, WeightOnlyLinear):  # the generic path's kernel choice: never while compiling
+        def use_kernel(self, x, _real=cls._use_kernel):
+            if torch.compiler.is_compiling():
+                raise AssertionError("a compiled call read the generic path's attributes")
+            return _real(self, x)
+        monkeypatch.setattr(cls, "_use_kernel", use_kernel)
+    torch._dynamo.reset()
+    counters.clear()
+    f = torch.compile(_layer_forward, backend=_merging_backend())
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        outs = [f(layer, x) for layer in layers]  # a recompile for the second layer raises
+    # Dynamo turns the raise into a graph break (the frame then runs eagerly): none but the
+    # layer's own break may stand
+    breaks = " ".join(counters["graph_break"])
+    assert "generic path" not in breaks and sum(counters["graph_break"].values()) == 1, dict(counters["graph_break"])
+    for got, want in zip(outs, eager):
+        for a, b in zip(got, want):
+            assert torch.equal(a, b)
+    stand_in_kernels.clear()
+    f(layers[0], x)
+    assert stand_in_kernels["prologue"] == 2 and sum(_gemm_launches(stand_in_kernels).values()) == 3
+    for cls, real in originals.items():
+        monkeypatch.setattr(cls, "_use_kernel", real)
+    for layer in layers:
+        set_backend(layer, "reference")
+    assert all(m._launch_plan is None for layer in layers for m in layer.values())
+    stand_in_kernels.clear()
+    ref = f(layers[1], x)
+    assert not stand_in_kernels  # the reference path: no kernel launched
+    for a, b in zip(ref, eager[1]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
