@@ -37,13 +37,20 @@ def _integer_gemm(owner: nn.Module, codes: torch.Tensor, delta: torch.Tensor, us
     flat, d = codes.reshape(-1, owner.in_features), delta.reshape(-1)
     if not use_kernel:
         return integer_linear(flat, d, unpacked(), owner.weight_scale.to(d.dtype), owner.bias)
-    from . import kernels
-    op = "w4a4_linear" if owner.bits == 4 else "w8a8_linear"
     if not owner._op_checked:
-        kernels.require(op)
+        from . import kernels
+        kernels.require("w4a4_linear" if owner.bits == 4 else "w8a8_linear")
         owner._op_checked = True
+    return _kernel_gemm(owner, owner.bits, flat, d, out_dtype)
+
+
+def _kernel_gemm(owner: nn.Module, bits: int, flat: torch.Tensor, d: torch.Tensor,
+                 out_dtype: torch.dtype) -> torch.Tensor:
+    """The fq W{bits}A{bits} kernel on ``owner``'s weight buffers for flat codes [M, d]."""
+    from . import kernels
+    op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
     out = out_dtype if out_dtype in (torch.bfloat16, torch.float16, torch.float32) else None
-    return getattr(kernels, op)(flat, d, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
+    return op(flat, d, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
 
 
 class _ModeFlagOnly:
@@ -88,6 +95,11 @@ class SitePrologue(_ModeFlagOnly, nn.Module):
         return (self.granularity == "token" and self.d_out is None
                 and (isinstance(rot, IdentityRotation) or (isinstance(rot, BlockHadamard))))
 
+    def kernel_block(self) -> int:
+        """The block size beta of the kernel's FWHT (0: no rotation)."""
+        rot = self.transform.rotation
+        return rot.beta if isinstance(rot, BlockHadamard) else 0
+
     def _use_kernel(self, x: torch.Tensor) -> bool:
         """Kernel or reference for this input; decided once per (backend, device type) and
         remembered, so compiled graphs see a constant branch."""
@@ -128,9 +140,8 @@ class SitePrologue(_ModeFlagOnly, nn.Module):
             return self._cache[2]
         if self._use_kernel(x):
             from . import kernels
-            beta = self.transform.rotation.beta if isinstance(self.transform.rotation, BlockHadamard) else 0
             flat = x.reshape(-1, x.shape[-1])
-            codes, delta = kernels.prologue(flat, self.d_in, beta, self.bits, self.clip_ratio)
+            codes, delta = kernels.prologue(flat, self.d_in, self.kernel_block(), self.bits, self.clip_ratio)
             out = codes.reshape(x.shape), delta.reshape(x.shape[:-1])
         else:
             out = self.reference(x)
@@ -266,12 +277,10 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         pro = self.prologue
         if not pro._use_kernel(x):
             return None
-        rot = pro.transform.rotation
-        beta = rot.beta if isinstance(rot, BlockHadamard) else 0
         gemm = self.stacked_gemm
         owner = gemm if gemm is not None else self
         n0, n1 = self.columns if gemm is not None else (0, self.out_features)
-        return (x.device.type, self.in_features, int(beta), int(pro.bits), float(pro.clip_ratio),
+        return (x.device.type, self.in_features, int(pro.kernel_block()), int(pro.bits), float(pro.clip_ratio),
                 int(owner.bits), int(owner.out_features), int(n0), int(n1), gemm is not None)
 
     def _planned_forward(self, x: torch.Tensor, plan: tuple) -> torch.Tensor:
@@ -285,10 +294,7 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         owner = pro._modules["gemm"] if stacked else self
         lead = x.shape[:-1]
         codes, delta = kernels.prologue(x.reshape(-1, k), pro.d_in, beta, abits, clip)
-        out = x.dtype if x.dtype in (torch.bfloat16, torch.float16, torch.float32) else None
-        op = kernels.w4a4_linear if wbits == 4 else kernels.w8a8_linear
-        y = op(codes, delta, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
-        y = y.reshape(*lead, n)
+        y = _kernel_gemm(owner, wbits, codes, delta, x.dtype).reshape(*lead, n)
         if stacked:
             y = y[..., n0:n1]
         return y.to(x.dtype if x.dtype.is_floating_point else torch.float32)
@@ -385,11 +391,14 @@ def _weight_only_reference(x: torch.Tensor, packed: torch.Tensor, scale: torch.T
     return y.to(x.dtype)
 
 
-def _weight_only_kernel(owner: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """The same by the fq W4A16 kernel on ``owner``'s packed INT4 buffers (one launch)."""
+def _weight_only_kernel(owner: nn.Module, x: torch.Tensor, k: int | None = None, n: int | None = None) -> torch.Tensor:
+    """The same by the fq W4A16 kernel on ``owner``'s packed INT4 buffers (one launch); ``k``,
+    ``n``: its widths where the caller has them (a launch plan), else read from ``owner``."""
     from . import kernels
-    return kernels.w4a16_linear(x.reshape(-1, owner.in_features), owner.weight_codes, owner.weight_scale,
-                                owner.bias).reshape(*x.shape[:-1], owner.out_features).to(x.dtype)
+    k = owner.in_features if k is None else k
+    n = owner.out_features if n is None else n
+    return kernels.w4a16_linear(x.reshape(-1, k), owner.weight_codes, owner.weight_scale,
+                                owner.bias).reshape(*x.shape[:-1], n).to(x.dtype)
 
 
 class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
@@ -442,13 +451,10 @@ class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
 
     def _planned_forward(self, x: torch.Tensor, plan: tuple) -> torch.Tensor:
         """The kernel path of :meth:`forward` from its launch plan (inside torch.compile)."""
-        from . import kernels
         _, k, n, n0, n1, stacked = plan
         if x.shape[-1] != k:
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {k}")
-        owner = self._modules["stacked"] if stacked else self
-        y = kernels.w4a16_linear(x.reshape(-1, k), owner.weight_codes, owner.weight_scale, owner.bias)
-        y = y.reshape(*x.shape[:-1], n).to(x.dtype)
+        y = _weight_only_kernel(self._modules["stacked"] if stacked else self, x, k, n)
         return y[..., n0:n1] if stacked else y
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
