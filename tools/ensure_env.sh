@@ -24,10 +24,20 @@ find_python() {
 }
 py="$(find_python)" || { echo "ensure_env: Python 3.12 not found (set FQ_PYTHON=/path/to/python3.12)" >&2; exit 1; }
 
-echo "ensure_env: creating $venv from environment.lock with $py (a few minutes on first run)" >&2
+echo "ensure_env: creating $venv from environment.lock with $py (about a minute on first run)" >&2
 rm -rf "$venv"
 "$py" -m venv "$venv"
-"$venv/bin/python" -m pip install -q --no-deps -r "$lock" >&2
+# The lock's ~200 wheels (torch's CUDA libraries alone are gigabytes) go in through uv, pinned in
+# the lock itself: it downloads and unpacks in parallel, about ten times faster than pip here.
+# pip stays in the venv (for users, and for the editable install and the check below); if uv
+# cannot be installed on this platform, pip installs the lock instead, and says so.
+uv_pin="$(grep -E '^uv==' "$lock" || true)"
+if [ -n "$uv_pin" ] && "$venv/bin/python" -m pip install -q --no-deps "$uv_pin" >&2; then
+  "$venv/bin/python" -m uv pip install -q --no-deps --python "$venv/bin/python" -r "$lock" >&2
+else
+  echo "ensure_env: uv unavailable (lock pin: '${uv_pin:-none}'); installing the lock with pip (slower)" >&2
+  "$venv/bin/python" -m pip install -q --no-deps -r "$lock" >&2
+fi
 "$venv/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$root" >&2
 "$venv/bin/python" -m pip check >&2 || echo "ensure_env: pip check reported the conflicts above (known: see README)" >&2
 echo "$want" > "$stamp"
