@@ -87,6 +87,18 @@ def test_component_table_lays_the_profiled_gemm_launches_against_the_cpu_count()
     assert len(warned) == 1 and warned[0].startswith("fq_w8a8: 5 fq GEMM launches") and "not merged" in warned[0]
 
 
+def test_table_names_the_arms_whose_graphs_skipped_cuda_graph_capture():
+    from fq.bench.policy import table
+    def arm(skips, parts):
+        return {"median_ms": 40.0, "p10_ms": 39.0, "p90_ms": 41.0,
+                "compile_stats": {"unique_graphs": 3, "graph_breaks": 0, "graph_break_reasons": {},
+                                  "cudagraph_skips": skips, "cudagraph_partitions": parts}}
+    out = table({"policy": "pi05", "size": "tiny", "device": "cpu", "date": "2026-12-18", "commit": "x",
+                 "arms": {"compiled_bf16": arm(0, 0), "fq_w4a4": arm(2, 5)}})
+    named = [line for line in out.splitlines() if "CUDA-graph capture" in line]
+    assert named == ["fq_w4a4: 2 compiled graph(s) skipped CUDA-graph capture, 5 capture partition(s)"], out
+
+
 @pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
 def test_compile_targets_exist_on_tiny(policy):
     adapter, model = _tiny(policy)
@@ -375,16 +387,18 @@ def test_groot_fq_arm_compiles_no_more_graphs_than_the_float_control():
     """The backbone has graph breaks in every decoder layer, so each layer's code is one frame
     reused for all layers; a fused consumer guarded on anything per-layer (its name was) would
     recompile it per layer (on the H100: up to Dynamo's limit, then eager)."""
-    from torch._dynamo.utils import counters
-
     from fq.bench.policy import run
     graphs = {}
     for arm in ("compiled_bf16", "fq_w4a4"):
-        counters.clear()
         res = run("groot_n17", [arm], size="tiny", device="cpu", warmup=1, iterations=1, out_dir=None,
                   compile_mode="default", compile_backend="eager", profile_calls=0)
-        assert "error" not in res["arms"][arm], res["arms"][arm]
-        graphs[arm] = counters["stats"]["unique_graphs"]
+        r = res["arms"][arm]
+        assert "error" not in r, r
+        cs = r["compile_stats"]  # this arm's own counts (the counters are cleared before it compiles)
+        graphs[arm] = cs["unique_graphs"]
+        # the backbone's breaks are counted with their reasons; no CUDA graphs on the eager backend
+        assert cs["graph_breaks"] > 0 and sum(cs["graph_break_reasons"].values()) <= cs["graph_breaks"], cs
+        assert cs["cudagraph_skips"] == cs["cudagraph_partitions"] == 0, cs
     assert 0 < graphs["fq_w4a4"] <= graphs["compiled_bf16"], graphs
 
 

@@ -110,6 +110,20 @@ def _check_guards(guards: str) -> None:
         raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
 
 
+def compile_stats() -> dict:
+    """What torch.compile did since ``torch._dynamo.utils.counters`` was last cleared: graphs
+    traced, graph breaks (total and the five most frequent reasons), and, with Inductor's
+    CUDA graphs, how many compiled graphs skipped capture (each then launches its kernels one by
+    one) and into how many partitions the capture was split (every partition is a replay)."""
+    from torch._dynamo.utils import counters
+    breaks = counters["graph_break"]
+    return {"unique_graphs": int(counters["stats"]["unique_graphs"]),
+            "graph_breaks": int(sum(breaks.values())),
+            "graph_break_reasons": {k[:160]: int(v) for k, v in breaks.most_common(5)},
+            "cudagraph_skips": int(counters["inductor"]["cudagraph_skips"]),
+            "cudagraph_partitions": int(counters["inductor"]["cudagraph_partitions"])}
+
+
 def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:
     """Wrap each (submodule path, method) the adapter names with torch.compile (``backend``
     passed through: "eager" traces with dynamo only, for fast checks). ``guards``: "all" keeps
@@ -491,7 +505,10 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
                 rec["prepared"] = adapter.latency_prepare(model)
             torch.set_float32_matmul_precision(fp32_matmul)
-            if arm != "eager_bf16" and compile_mode != "none":
+            compiled = arm != "eager_bf16" and compile_mode != "none"
+            if compiled:
+                from torch._dynamo.utils import counters
+                counters.clear()  # compile_stats() then counts this arm's compilation only
                 compile_model(model, targets, compile_mode, compile_backend, guards)
                 rec["compile_mode"] = compile_mode
                 rec["compile_backend"] = compile_backend
@@ -506,6 +523,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 return sample_actions(model, obs, noise)
 
             rec.update(time_call(observation_to_action, warmup, iterations, dev))
+            if compiled:  # everything the warm-up and timed calls compiled (before any profiling pass)
+                rec["compile_stats"] = compile_stats()
             if dev.type == "cuda":
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
@@ -582,6 +601,11 @@ def table(result: dict) -> str:
                      f"{st.get('quantized_projections_MB', float('nan')):9.1f} {r.get('peak_gpu_memory_MiB', float('nan')):9.0f} "
                      f"{r.get('build_s', float('nan')):8.1f} {r.get('first_call_s', float('nan')):7.1f}  "
                      f"{'' if g is None else _gate_cell(g)}")
+    for a, r in result["arms"].items():
+        cs = r.get("compile_stats")
+        if cs and (cs["cudagraph_skips"] or cs["cudagraph_partitions"]):
+            lines.append(f"{a}: {cs['cudagraph_skips']} compiled graph(s) skipped CUDA-graph capture, "
+                         f"{cs['cudagraph_partitions']} capture partition(s)")
     if "compilation_share_of_reduction" in result:
         lines.append(f"compilation explains {result['compilation_share_of_reduction']:.0%} of the eager-to-W4A4 reduction")
     lines += component_table(result)
