@@ -13,83 +13,13 @@ import collections
 import pytest
 import torch
 
-CALLS: collections.Counter = collections.Counter()
-
-
-@torch.library.custom_op("fqcpu::prologue", mutates_args=())
-def _prologue(x: torch.Tensor, inv_scale: torch.Tensor | None, beta: int, bits: int,
-              clip_ratio: float) -> tuple[torch.Tensor, torch.Tensor]:
-    from fq.hadamard import block_fwht
-    from fq.quant import quantize_activations
-    CALLS["prologue"] += 1
-    z = x.float() if inv_scale is None else x.float() * inv_scale
-    if beta:
-        z = block_fwht(z, beta)
-    codes, delta = quantize_activations(z, bits, clip_ratio)
-    return codes, delta.float()
-
-
-@_prologue.register_fake
-def _(x, inv_scale, beta, bits, clip_ratio):
-    return torch.empty_like(x, dtype=torch.int8), x.new_empty(x.shape[:-1], dtype=torch.float32)
-
-
-@torch.library.custom_op("fqcpu::gemm", mutates_args=())
-def _gemm(codes: torch.Tensor, delta: torch.Tensor, w: torch.Tensor, w_scale: torch.Tensor,
-          bias: torch.Tensor | None, bits: int) -> torch.Tensor:
-    from fq.integer import integer_linear
-    from fq.qlinear import unpack_int4
-    CALLS[(f"w{bits}a{bits}", codes.shape[0], codes.shape[1], w.shape[0])] += 1
-    return integer_linear(codes, delta, unpack_int4(w) if bits == 4 else w, w_scale, bias)
-
-
-@_gemm.register_fake
-def _(codes, delta, w, w_scale, bias, bits):
-    return codes.new_empty((codes.shape[0], w.shape[0]), dtype=torch.float32)
-
-
-@torch.library.custom_op("fqcpu::w4a16", mutates_args=())
-def _w4a16(x: torch.Tensor, w: torch.Tensor, w_scale: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    from fq.qlinear import _weight_only_reference
-    CALLS[("w4a16", x.shape[0], x.shape[1], w.shape[0])] += 1
-    return _weight_only_reference(x, w, w_scale, bias, 4)
-
-
-@_w4a16.register_fake
-def _(x, w, w_scale, bias):
-    return x.new_empty((x.shape[0], w.shape[0]))
-
-
-def _flat(op, x, *args):
-    """fq.kernels' entry points flatten the leading token dimensions; so do the stand-ins."""
-    lead = x.shape[:-1]
-    out = op(x.reshape(-1, x.shape[-1]), *args)
-    return out.reshape(*lead, out.shape[-1])
-
-
 @pytest.fixture
-def stand_in_kernels(monkeypatch):
-    """fq.kernels' Python entry points replaced by the counting CPU custom ops above."""
-    from fq import kernels
-
-    def prologue(x, inv_scale, beta, bits, clip_ratio=1.0):
-        lead, k = x.shape[:-1], x.shape[-1]
-        codes, delta = torch.ops.fqcpu.prologue(x.reshape(-1, k), inv_scale, int(beta or 0), int(bits),
-                                                float(clip_ratio))
-        return codes.reshape(*lead, k), delta.reshape(lead)
-
-    def linear(bits):
-        def f(codes, delta, w, w_scale, bias=None, out_dtype=None):
-            return _flat(lambda c, d: torch.ops.fqcpu.gemm(c, d, w, w_scale, bias, bits), codes, delta.reshape(-1))
-        return f
-    monkeypatch.setattr(kernels, "require", lambda *a, **k: None)
-    monkeypatch.setattr(kernels, "prologue", prologue)
-    monkeypatch.setattr(kernels, "w4a4_linear", linear(4))
-    monkeypatch.setattr(kernels, "w8a8_linear", linear(8))
-    monkeypatch.setattr(kernels, "w4a16_linear",
-                        lambda x, w, s, b=None: _flat(lambda v: torch.ops.fqcpu.w4a16(v, w, s, b), x))
-    CALLS.clear()
-    return CALLS
+def stand_in_kernels():
+    """fq.kernels' Python entry points replaced by the counting CPU custom ops of
+    fq.bench.standins (restored after the test)."""
+    from fq.bench.standins import stand_in_kernels as standins
+    with standins() as calls:
+        yield calls
 
 
 def _merging_backend():

@@ -1,0 +1,238 @@
+"""The CPU's own work in a compiled observation-to-action call, measured without a GPU.
+
+    python -m fq.bench overhead --policy pi05 [--arms compiled_bf16,fq_w4a4,fq_w8a8] [--guards all]
+
+On the GPU a compiled call is CUDA-graph replays with CPU work between and before them:
+Dynamo's guard checks at every call of a compiled target, and the Python glue between the
+targets. Where the GPU waits for that work (pi0.5's sampling loop synchronizes the stream
+before every denoising step: docs/latency.md) it is latency, and the fq arms carry more of it
+than compiled BF16 (their modules' attributes add guards). This benchmark isolates it on the
+CPU: each arm of a tiny policy with the *full model's layer counts* (tiny widths; the guards
+scale with the layers, not with the widths) is quantized as ``fq.bench policy`` does, put on the
+kernel backend with fq's kernels replaced by the CPU stand-ins of :mod:`fq.bench.standins`, and
+compiled with a backend that returns the outputs of the graph's first call. A timed call is then
+nothing but Dynamo's per-call work and the glue. Per compile target: CPU ms per
+observation-to-action call (median over repeats of ``--calls`` calls), and each fq arm's ratio to
+compiled BF16, side by side in one run; written to results/bench/overhead-<policy>-cpu-<date>.json.
+The absolute times are this CPU's; the GPU machine's host CPU is faster, the ratios travel.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import gc
+import json
+import platform
+import statistics
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from ..report import checkout_commit
+from .policy import GUARDS, PRESET_OF, REPO, compile_model, compile_stats, fast_build_preset, profile_components
+
+ARMS = ("compiled_bf16", "fq_w4a4", "fq_w8a8")
+
+
+def tiny_spec(policy: str, depth: str = "full"):
+    """The tiny specification, at the full model's layer counts (``depth="full"``, the
+    benchmark's) or at the tiny ones (``"tiny"``: fast, for tests)."""
+    from ..policies.build import GROOT_TINY, PI05_TINY
+    if depth == "tiny":
+        return {"pi05": PI05_TINY, "groot_n17": GROOT_TINY}[policy]
+    if depth != "full":
+        raise ValueError(f"depth must be 'full' or 'tiny', got {depth!r}")
+    return full_depth_spec(policy)
+
+
+def full_depth_spec(policy: str):
+    """The tiny specification with the full model's layer counts (pi0.5: 18 layers in the
+    backbone and in the expert; GR00T N1.7: the 16 backbone layers it keeps, 4 VL self-attention
+    layers, a 32-block DiT)."""
+    from ..policies.build import GROOT_TINY, PI05_TINY
+    if policy == "pi05":
+        return replace(PI05_TINY, depth=18)
+    if policy == "groot_n17":
+        return replace(GROOT_TINY, text_layers=16, select_layer=16, vl_sa_layers=4, dit_layers=32)
+    raise ValueError(f"unknown policy {policy!r} (known: groot_n17, pi05)")
+
+
+def _returns_first_outputs(gm, example_inputs):
+    """A torch.compile backend whose compiled graph returns what the graph computed on its first
+    call: a later call costs Dynamo's guards and the call itself, no tensor work."""
+    out = gm(*example_inputs)
+    return lambda *args: out
+
+
+def _build(policy: str, arm: str, seed: int, depth: str = "full"):
+    from ..adapters.base import LoadedPolicy
+    from ..adapters.registry import get_adapter
+    from ..policies.build import build_groot_n17, build_pi05, make_noise, make_observation, sample_actions
+    from ..policies.runtime import PolicyHandle
+    from ..qlinear import fuse_site_gemms, set_backend
+    from ..recipe import quantize
+    adapter, _ = get_adapter(policy)
+    build = {"groot_n17": build_groot_n17, "pi05": build_pi05}[policy]
+    model = build("tiny", seed=seed, spec=tiny_spec(policy, depth), **(getattr(adapter, "latency_build", None) or {}))
+    loaded = LoadedPolicy(model, f"random:{policy}:tiny-{depth}-depth:seed{seed}", None,
+                          PolicyHandle(policy, "random", size="tiny"))
+    obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=seed + 2)
+    if arm != "compiled_bf16":
+        batches = [make_observation(model, batch=1, seed=seed + 100 + i) for i in range(2)]
+        quantize(model, adapter.sites(loaded), lambda b: sample_actions(model, b, make_noise(model, 1, seed=seed + 7)),
+                 batches, fast_build_preset(PRESET_OF[arm]), backend="reference", seed=seed, reservoir=256)
+        fuse_site_gemms(model)
+        set_backend(model, "kernel")
+    sample_actions(model, obs, noise)  # the eager call that makes the fq consumers' launch plans
+    if hasattr(adapter, "latency_prepare"):
+        adapter.latency_prepare(model)
+    return adapter, model, (lambda: sample_actions(model, obs, noise))
+
+
+def _uncompile(model, targets) -> None:
+    """Undo :func:`compile_model`: the targets' instance attributes (the compiled wrappers) go,
+    so the class methods are seen again."""
+    for path, method in targets:
+        (model.get_submodule(path) if path else model).__dict__.pop(method, None)
+
+
+def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str) -> dict:
+    """One built arm: compile its targets (outputs cached), then CPU ms per observation-to-action
+    call in each compile target, in the rest (glue) and in the whole call, each the minimum and
+    the median over ``repeats`` of the mean over ``calls`` calls, the garbage collector off while
+    timed. The compiled wrappers are removed afterwards."""
+    from torch._dynamo.utils import counters
+
+    from .standins import CALLS
+    torch._dynamo.reset()
+    counters.clear()
+    compile_model(model, adapter.compile_targets, "default", backend=_returns_first_outputs, guards=guards)
+    try:
+        for _ in range(3):
+            call()
+        stats = compile_stats()
+        CALLS.clear()
+        gc.collect()
+        gc.disable()
+        try:
+            runs = [profile_components(model, adapter.compile_targets, call, calls, torch.device("cpu"))
+                    for _ in range(repeats)]
+        finally:
+            gc.enable()
+        kernel_calls = sum(CALLS.values())
+    finally:
+        _uncompile(model, adapter.compile_targets)
+        torch._dynamo.reset()
+
+    def agg(xs):
+        xs = list(xs)
+        return {"min": min(xs), "median": statistics.median(xs)}
+    names = list(runs[0]["components"])
+    return {"components": {n: {**agg(r["components"][n]["ms_per_obs"] for r in runs),
+                               "calls_per_obs": runs[0]["components"][n]["calls_per_obs"]} for n in names},
+            "rest_ms": agg(r["components_rest_ms"] for r in runs),
+            "call_ms": agg(r["components_call_ms"] for r in runs),
+            "compile_stats": stats,
+            # the stand-ins must not run once compiled (the backend returns cached outputs): a call
+            # here means fq work ran eagerly between the targets, and its tensor work is in the time
+            "stand_in_calls_while_timed": kernel_calls}
+
+
+def _best(rounds: list[dict]) -> dict:
+    """The round with the fastest whole call (rounds alternate the arms, so a slow stretch of
+    this machine lands on every arm alike); every round's whole-call minimum is kept beside it."""
+    best = dict(min(rounds, key=lambda r: r["call_ms"]["min"]))
+    best["call_ms_min_by_round"] = [r["call_ms"]["min"] for r in rounds]
+    return best
+
+
+def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, rounds: int = 2, guards: str = "all",
+        seed: int = 0, depth: str = "full", out_dir: Path | None = None) -> dict:
+    """Every arm built first, then ``rounds`` rounds that compile and time each arm in turn.
+    ``depth``: the tiny policy at the full model's layer counts, or at its own (tests)."""
+    from .standins import stand_in_kernels
+    if guards not in GUARDS:
+        raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+    bad = [a for a in arms if a not in ARMS]
+    if bad:
+        raise ValueError(f"unknown arm(s) {', '.join(bad)} (known: {', '.join(ARMS)})")
+    result = {"benchmark": "overhead", "policy": policy, "depth": depth, "spec": repr(tiny_spec(policy, depth)),
+              "device": "cpu", "cpu": platform.processor() or platform.machine(),
+              "date": _dt.date.today().isoformat(), "commit": checkout_commit(), "torch": torch.__version__,
+              "guards": guards, "calls": calls, "repeats": repeats, "rounds": rounds,
+              "note": "fq kernels replaced by CPU stand-ins; compiled graphs return cached outputs: only "
+                      "Dynamo's per-call work and the glue between compile targets are timed (one thread)",
+              "arms": {}}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the host thread that issues a compiled call is one thread
+    try:
+        with stand_in_kernels():
+            built = {arm: _build(policy, arm, seed, depth) for arm in arms}
+            by_round: dict[str, list] = {arm: [] for arm in arms}
+            for i in range(rounds):
+                for arm in arms:
+                    adapter, model, call = built[arm]
+                    by_round[arm].append(measure_arm(adapter, model, call, calls=calls, repeats=repeats,
+                                                     guards=guards))
+                    print(json.dumps({"round": i, arm: by_round[arm][-1]["call_ms"]}), flush=True)
+    finally:
+        torch.set_num_threads(threads)
+    result["arms"] = {arm: _best(rs) for arm, rs in by_round.items()}
+    base = result["arms"].get("compiled_bf16")
+    if base:
+        for r in result["arms"].values():
+            r["call_ratio_vs_compiled_bf16"] = r["call_ms"]["min"] / base["call_ms"]["min"]
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        g = "" if guards == "all" else f"-guards_{guards}"
+        d = "" if depth == "full" else f"-{depth}_depth"
+        path = out_dir / f"overhead-{policy}{d}{g}-cpu-{result['date']}.json"
+        path.write_text(json.dumps(result, indent=1, default=str))
+        result["written"] = str(path)
+    print(table(result))
+    return result
+
+
+def table(result: dict) -> str:
+    """Per compile target and arm: CPU ms per observation-to-action call, the minimum over the
+    repeats of the best round (x calls per call)."""
+    arms = result["arms"]
+    names = list(dict.fromkeys(n for r in arms.values() for n in r["components"]))
+    w = max([len(n) for n in names] + [26])
+
+    def row(label, cells):
+        return f"{label:{w}s} " + " ".join(cells)
+    lines = [f"{result['policy']} (tiny widths, {result.get('depth', 'full')} depth): CPU ms per compiled observation-to-action call, "
+             f"{result['cpu']}, {result['date']}, commit {result['commit']}, guards: {result['guards']}",
+             row("", (f"{a:>18s}" for a in arms))]
+    for n in names:
+        lines.append(row(n, (f"{r['components'][n]['min']:9.3f} x{r['components'][n]['calls_per_obs']:<7.3g}"
+                             if n in r["components"] else f"{'-':>18s}" for r in arms.values())))
+    lines.append(row("rest (between targets)", (f"{r['rest_ms']['min']:9.3f}{'':9s}" for r in arms.values())))
+    lines.append(row("whole call", (f"{r['call_ms']['min']:9.3f}{'':9s}" for r in arms.values())))
+    if "compiled_bf16" in arms:
+        lines.append(row("whole call / compiled BF16",
+                         (f"{r['call_ratio_vs_compiled_bf16']:9.2f}{'':9s}" for r in arms.values())))
+    for a, r in arms.items():
+        if r["stand_in_calls_while_timed"]:
+            lines.append(f"{a}: {r['stand_in_calls_while_timed']} fq kernel calls ran eagerly while timed")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m fq.bench overhead", description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True, choices=["groot_n17", "pi05"])
+    p.add_argument("--arms", default=",".join(ARMS))
+    p.add_argument("--calls", type=int, default=20, help="observation-to-action calls per repeat")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--rounds", type=int, default=2, help="rounds over the arms (each compiles and times every arm)")
+    p.add_argument("--guards", default="all", choices=GUARDS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--depth", default="full", choices=["full", "tiny"],
+                   help="layer counts of the tiny policy: the full model's (default) or the tiny ones")
+    p.add_argument("--out", default=str(REPO / "results" / "bench"))
+    a = p.parse_args(argv)
+    run(a.policy, a.arms.split(","), calls=a.calls, repeats=a.repeats, rounds=a.rounds, guards=a.guards, seed=a.seed,
+        depth=a.depth, out_dir=Path(a.out))
+    return 0

@@ -1,0 +1,52 @@
+"""fq.bench overhead: the CPU-only benchmark of a compiled call's own work (Dynamo's per-call
+guards and the glue between compile targets), on the tiny policies at their own depth."""
+import json
+
+import pytest
+import torch
+
+
+def test_built_fq_arm_ran_the_stand_ins_and_holds_launch_plans():
+    from fq.bench.overhead import _build
+    from fq.bench.standins import stand_in_kernels
+    from fq.qlinear import QuantLinear
+    with stand_in_kernels() as calls:
+        _, model, _ = _build("pi05", "fq_w4a4", 0, depth="tiny")
+        assert calls["prologue"] > 0 and sum(v for k, v in calls.items() if k != "prologue") > 0
+    consumers = [m for m in model.modules() if isinstance(m, QuantLinear)]
+    assert consumers and all(m._launch_plan is not None for m in consumers)
+    from fq import kernels
+    assert kernels.prologue.__module__ == "fq.kernels"  # the stand-ins are gone after the block
+
+
+def test_cached_backend_returns_the_first_outputs():
+    from fq.bench.overhead import _returns_first_outputs
+    f = torch.compile(lambda x: x * 2, backend=_returns_first_outputs, dynamic=False)
+    a = f(torch.ones(3))
+    assert torch.equal(f(torch.full((3,), 5.0)), a)
+
+
+@pytest.mark.slow
+def test_overhead_bench_times_compiled_calls_with_no_kernel_work(tmp_path):
+    from fq.bench.overhead import run, table
+    res = run("pi05", ["compiled_bf16", "fq_w4a4"], calls=2, repeats=2, rounds=2, depth="tiny", out_dir=tmp_path)
+    written = json.loads((tmp_path / f"overhead-pi05-tiny_depth-cpu-{res['date']}.json").read_text())
+    assert set(written["arms"]) == {"compiled_bf16", "fq_w4a4"}
+    for arm, r in res["arms"].items():
+        assert r["stand_in_calls_while_timed"] == 0, arm  # compiled graphs ran no kernel stand-in
+        assert r["components"]["model.denoise_step"]["calls_per_obs"] == 10  # pi0.5's steps
+        assert r["compile_stats"]["unique_graphs"] >= 3 and r["compile_stats"]["cudagraph_skips"] == 0
+        assert 0 < r["call_ms"]["min"] <= r["call_ms"]["median"]
+        assert len(r["call_ms_min_by_round"]) == 2 and r["call_ms"]["min"] == min(r["call_ms_min_by_round"])
+        assert sum(c["min"] for c in r["components"].values()) < r["call_ms"]["median"]
+    assert res["arms"]["compiled_bf16"]["call_ratio_vs_compiled_bf16"] == 1.0
+    out = table(res).splitlines()
+    assert out[-1].startswith("whole call / compiled BF16") and any("model.denoise_step" in x for x in out)
+
+
+def test_unknown_arm_or_depth_is_refused():
+    from fq.bench.overhead import run, tiny_spec
+    with pytest.raises(ValueError, match="eager_bf16"):
+        run("pi05", ["eager_bf16"], depth="tiny")
+    with pytest.raises(ValueError, match="depth"):
+        tiny_spec("pi05", "half")
