@@ -33,6 +33,8 @@ THREADS = 1                    # torch CPU threads (1 is fastest on a shared 2-c
 STORAGE_PRESETS = ["fq_w8a8", "fq_w4a4", "fq_w4a4_od8"]
 BENCH_GLOB = "results/bench/policy-*.json"
 KERNEL_BENCH_GLOB = "results/bench/kernels-*.json"
+OVERHEAD_GLOB = "results/bench/overhead-*-cpu-*.json"   # python -m fq.bench overhead (CPU, full depth, all guards)
+OVERHEAD_LABEL = {"compiled_bf16": "compiled BF16", "fq_w8a8": "FQ W8A8", "fq_w4a4": "FQ W4A4"}  # torch.compile, not TRT
 KERNEL_M = 16                   # token count shown for the GEMM-level speedups (batch-1 action expert scale)
 ARM_LABEL = {"eager_bf16": "BF16 PyTorch", "compiled_bf16": "TRT BF16", "fq_w8a8": "FQ W8A8", "fq_w4a4": "FQ W4A4",
              "fq_w4a4_od8": "FQ W4A4 + o/d INT8"}
@@ -243,6 +245,41 @@ else:
     latex.write_fragment(r"\noindent\emph{GEMM-level kernel benchmark: not run here (no GPU; the gpu tier runs "
                          r"\texttt{python -m fq.bench kernels}).}", "fig_kernels")
     print("not run here: no kernel benchmark results under results/bench (the gpu tier runs `python -m fq.bench kernels`)")
+
+# %% [markdown]
+# ## The CPU's share of a compiled call
+# From `python -m fq.bench overhead` (CPU only): per compile target, the host's work in one
+# compiled observation-to-action call (Dynamo's per-call guards and the glue between targets;
+# kernels replaced by CPU stand-ins, compiled graphs returning cached outputs), tiny widths at the
+# full models' layer counts. Where the GPU waits for the host (pi0.5's sampling loop synchronizes
+# before every denoising step) this time is latency. Absolute values are the recording machine's.
+
+# %%
+newest_overhead = {}  # the newest full-depth, all-guards run per policy
+for f in sorted(Path(f) for f in glob.glob(str(root / OVERHEAD_GLOB))):
+    doc = json.loads(f.read_text())
+    if doc.get("depth", "full") == "full" and doc.get("guards") == "all" and \
+            doc.get("date", "") >= newest_overhead.get(doc["policy"], {}).get("date", ""):
+        newest_overhead[doc["policy"]] = doc
+orows = []
+for pol, doc in newest_overhead.items():
+    for arm, r in doc["arms"].items():
+        parts = {name.split(".")[-2] if name.endswith(".forward") else name.split(".")[-1]: c["min"]
+                 for name, c in r["components"].items()}
+        parts["rest"] = r["rest_ms"]["min"]
+        for target, ms in parts.items():
+            orows.append({"policy": pol, "target": target, "method": OVERHEAD_LABEL.get(arm, arm), "ms per call": ms})
+if orows:
+    import altair as alt
+    odf = pd.DataFrame(orows)
+    ochart = alt.hconcat(*(figures.grouped_bars(odf[odf.policy == pol], x="target", y="ms per call", color="method",
+                                                fmt=".2f", width=260, height=170, title=pol)
+                           for pol in dict.fromkeys(odf.policy))).properties(
+        title="Host CPU work per compiled observation-to-action call (fq.bench overhead)")
+    figures.save(ochart, "fig_cpu_overhead", png=PNG_PREVIEW)
+    display(odf.pivot_table(index=["policy", "target"], columns="method", values="ms per call", sort=False))
+else:
+    print("not run here: no results/bench/overhead-*.json (`python -m fq.bench overhead --policy pi05`)")
 
 # %% [markdown]
 # ## Outputs

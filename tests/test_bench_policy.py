@@ -92,11 +92,13 @@ def test_table_names_the_arms_whose_graphs_skipped_cuda_graph_capture():
     def arm(skips, parts):
         return {"median_ms": 40.0, "p10_ms": 39.0, "p90_ms": 41.0,
                 "compile_stats": {"unique_graphs": 3, "graph_breaks": 0, "graph_break_reasons": {},
-                                  "cudagraph_skips": skips, "cudagraph_partitions": parts}}
+                                  "cudagraph_skips": skips, "cudagraph_partitions": parts,
+                                  "cudagraph_non_static_inputs": 2 * parts}}
     out = table({"policy": "pi05", "size": "tiny", "device": "cpu", "date": "2026-12-18", "commit": "x",
                  "arms": {"compiled_bf16": arm(0, 0), "fq_w4a4": arm(2, 5)}})
     named = [line for line in out.splitlines() if "CUDA-graph capture" in line]
-    assert named == ["fq_w4a4: 2 compiled graph(s) skipped CUDA-graph capture, 5 capture partition(s)"], out
+    assert named == ["fq_w4a4: 2 compiled graph(s) skipped CUDA-graph capture, 5 capture partition(s), "
+                     "10 non-static input(s) of the recorded graphs"], out
 
 
 @pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
@@ -398,7 +400,7 @@ def test_groot_fq_arm_compiles_no_more_graphs_than_the_float_control():
         graphs[arm] = cs["unique_graphs"]
         # the backbone's breaks are counted with their reasons; no CUDA graphs on the eager backend
         assert cs["graph_breaks"] > 0 and sum(cs["graph_break_reasons"].values()) <= cs["graph_breaks"], cs
-        assert cs["cudagraph_skips"] == cs["cudagraph_partitions"] == 0, cs
+        assert cs["cudagraph_skips"] == cs["cudagraph_partitions"] == cs["cudagraph_non_static_inputs"] == 0, cs
     assert 0 < graphs["fq_w4a4"] <= graphs["compiled_bf16"], graphs
 
 

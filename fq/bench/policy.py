@@ -114,14 +114,17 @@ def compile_stats() -> dict:
     """What torch.compile did since ``torch._dynamo.utils.counters`` was last cleared: graphs
     traced, graph breaks (total and the five most frequent reasons), and, with Inductor's
     CUDA graphs, how many compiled graphs skipped capture (each then launches its kernels one by
-    one) and into how many partitions the capture was split (every partition is a replay)."""
+    one), into how many partitions the capture was split (every partition is a replay) and how
+    many inputs of the recorded graphs are not static (copied into the graph's memory at every
+    replay: a kernel and CPU work each)."""
     from torch._dynamo.utils import counters
     breaks = counters["graph_break"]
     return {"unique_graphs": int(counters["stats"]["unique_graphs"]),
             "graph_breaks": int(sum(breaks.values())),
             "graph_break_reasons": {k[:160]: int(v) for k, v in breaks.most_common(5)},
             "cudagraph_skips": int(counters["inductor"]["cudagraph_skips"]),
-            "cudagraph_partitions": int(counters["inductor"]["cudagraph_partitions"])}
+            "cudagraph_partitions": int(counters["inductor"]["cudagraph_partitions"]),
+            "cudagraph_non_static_inputs": int(counters["inductor"]["cudagraph_recorded_non_static_inputs"])}
 
 
 def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:
@@ -603,9 +606,10 @@ def table(result: dict) -> str:
                      f"{'' if g is None else _gate_cell(g)}")
     for a, r in result["arms"].items():
         cs = r.get("compile_stats")
-        if cs and (cs["cudagraph_skips"] or cs["cudagraph_partitions"]):
+        if cs and (cs["cudagraph_skips"] or cs["cudagraph_partitions"] or cs.get("cudagraph_non_static_inputs")):
             lines.append(f"{a}: {cs['cudagraph_skips']} compiled graph(s) skipped CUDA-graph capture, "
-                         f"{cs['cudagraph_partitions']} capture partition(s)")
+                         f"{cs['cudagraph_partitions']} capture partition(s), "
+                         f"{cs.get('cudagraph_non_static_inputs', 0)} non-static input(s) of the recorded graphs")
     if "compilation_share_of_reduction" in result:
         lines.append(f"compilation explains {result['compilation_share_of_reduction']:.0%} of the eager-to-W4A4 reduction")
     lines += component_table(result)
