@@ -161,3 +161,37 @@ def test_compiled_consumers_take_their_launch_plan(rng, stand_in_kernels, monkey
     assert not stand_in_kernels  # the reference path: no kernel launched
     for a, b in zip(ref, eager[1]):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def _non_static_inputs(policy, arm) -> list[int]:
+    """Per compiled forward graph of the arm's targets (tiny policy, stand-in kernels), how many
+    of its inputs are not static: with CUDA graphs each of these is copied into the recorded
+    graph's memory at every replay (parameters and buffers of modules are static)."""
+    from torch._dynamo.backends.common import aot_autograd
+
+    from fq.bench.overhead import _build
+    from fq.bench.policy import compile_model
+    from fq.bench.standins import stand_in_kernels
+    counts = []
+
+    def forward(gm, example_inputs):
+        meta = torch._guards.TracingContext.try_get().fw_metadata
+        counts.append(len(gm.graph.find_nodes(op="placeholder")) - len(meta.static_input_indices))
+        return gm
+    torch._dynamo.reset()
+    with stand_in_kernels():
+        adapter, model, call = _build(policy, arm, 0, depth="tiny")
+        compile_model(model, adapter.compile_targets, "default", backend=aot_autograd(fw_compiler=forward))
+        call()
+    torch._dynamo.reset()
+    return counts
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["pi05", "groot_n17"])
+def test_fq_weights_are_static_inputs_of_the_compiled_graphs(policy):
+    """The fq arm's compiled graphs take no more non-static inputs than compiled BF16's: every
+    weight code, scale, bias and fold-before diagonal the kernel path reads (through launch
+    plans and stacked GEMMs) is a module buffer Dynamo marks static, so no replay copies one."""
+    bf16, fq = _non_static_inputs(policy, "compiled_bf16"), _non_static_inputs(policy, "fq_w4a4")
+    assert len(bf16) == len(fq) > 0 and fq == bf16, (bf16, fq)
