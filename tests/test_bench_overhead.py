@@ -8,7 +8,7 @@ import torch
 
 def test_built_fq_arm_ran_the_stand_ins_and_holds_launch_plans():
     from fq.bench.overhead import _build
-    from fq.bench.standins import stand_in_kernels
+    from fq.bench._standins import stand_in_kernels
     from fq.qlinear import QuantLinear
     with stand_in_kernels() as calls:
         _, model, _ = _build("pi05", "fq_w4a4", 0, depth="tiny")

@@ -16,8 +16,8 @@ import torch
 @pytest.fixture
 def stand_in_kernels():
     """fq.kernels' Python entry points replaced by the counting CPU custom ops of
-    fq.bench.standins (restored after the test)."""
-    from fq.bench.standins import stand_in_kernels as standins
+    fq.bench._standins (restored after the test)."""
+    from fq.bench._standins import stand_in_kernels as standins
     with standins() as calls:
         yield calls
 
@@ -171,7 +171,7 @@ def _non_static_inputs(policy, arm) -> list[int]:
 
     from fq.bench.overhead import _build
     from fq.bench.policy import compile_model
-    from fq.bench.standins import stand_in_kernels
+    from fq.bench._standins import stand_in_kernels
     counts = []
 
     def forward(gm, example_inputs):

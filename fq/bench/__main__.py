@@ -1,7 +1,8 @@
 """python -m fq.bench <name> [options]: runs fq.bench.<name>.main(options).
 
 Names: kernels (native kernels vs stock PyTorch at the policies' GEMM shapes), policy
-(whole-policy latency), and any other module of this package that defines main(argv)."""
+(whole-policy latency), overhead (the host CPU's work per compiled call, no GPU needed), and any
+other module of this package that defines main(argv)."""
 from __future__ import annotations
 
 import importlib

@@ -9,7 +9,7 @@ before every denoising step: docs/latency.md) it is latency, and the fq arms car
 than compiled BF16 (their modules' attributes add guards). This benchmark isolates it on the
 CPU: each arm of a tiny policy with the *full model's layer counts* (tiny widths; the guards
 scale with the layers, not with the widths) is quantized as ``fq.bench policy`` does, put on the
-kernel backend with fq's kernels replaced by the CPU stand-ins of :mod:`fq.bench.standins`, and
+kernel backend with fq's kernels replaced by the CPU stand-ins of :mod:`fq.bench._standins`, and
 compiled with a backend that returns the outputs of the graph's first call. A timed call is then
 nothing but Dynamo's per-call work and the glue. Per compile target: CPU ms per
 observation-to-action call (median over repeats of ``--calls`` calls), and each fq arm's ratio to
@@ -104,7 +104,7 @@ def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str) 
     timed. The compiled wrappers are removed afterwards."""
     from torch._dynamo.utils import counters
 
-    from .standins import CALLS
+    from ._standins import CALLS
     torch._dynamo.reset()
     counters.clear()
     compile_model(model, adapter.compile_targets, "default", backend=_returns_first_outputs, guards=guards)
@@ -151,7 +151,7 @@ def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, roun
         seed: int = 0, depth: str = "full", out_dir: Path | None = None) -> dict:
     """Every arm built first, then ``rounds`` rounds that compile and time each arm in turn.
     ``depth``: the tiny policy at the full model's layer counts, or at its own (tests)."""
-    from .standins import stand_in_kernels
+    from ._standins import stand_in_kernels
     if guards not in GUARDS:
         raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
     bad = [a for a in arms if a not in ARMS]
