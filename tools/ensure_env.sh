@@ -29,13 +29,24 @@ rm -rf "$venv"
 "$py" -m venv "$venv"
 # The lock's ~200 wheels (torch's CUDA libraries alone are gigabytes) go in through uv, pinned in
 # the lock itself: it downloads and unpacks in parallel, about ten times faster than pip here.
-# pip stays in the venv (for users, and for the editable install and the check below); if uv
-# cannot be installed on this platform, pip installs the lock instead, and says so.
+# pip stays in the venv (for users, and for the editable install and the check below). uv reads
+# pip's index settings as pip has them (environment or pip.conf); where uv cannot be installed or
+# its install fails, pip installs the lock instead, and says so.
 uv_pin="$(grep -E '^uv==' "$lock" || true)"
-if [ -n "$uv_pin" ] && "$venv/bin/python" -m pip install -q --no-deps "$uv_pin" >&2; then
-  "$venv/bin/python" -m uv pip install -q --no-deps --python "$venv/bin/python" -r "$lock" >&2
+pipcfg() { "$venv/bin/python" -m pip config get "global.$1" 2>/dev/null || true; }
+uv_env=()
+for pair in "index-url UV_INDEX_URL PIP_INDEX_URL" "extra-index-url UV_EXTRA_INDEX_URL PIP_EXTRA_INDEX_URL" \
+            "find-links UV_FIND_LINKS PIP_FIND_LINKS"; do
+  read -r key uvvar pipvar <<<"$pair"
+  val="${!pipvar:-$(pipcfg "$key")}"
+  [ "$uvvar" = UV_FIND_LINKS ] && val="$(echo $val | tr ' ' ',')"  # pip: whitespace-separated; uv: commas
+  [ -n "$val" ] && uv_env+=("$uvvar=$val")
+done
+if [ -n "$uv_pin" ] && "$venv/bin/python" -m pip install -q --no-deps "$uv_pin" >&2 &&
+   env ${uv_env[@]+"${uv_env[@]}"} "$venv/bin/python" -m uv pip install -q --no-deps --python "$venv/bin/python" -r "$lock" >&2; then
+  :
 else
-  echo "ensure_env: uv unavailable (lock pin: '${uv_pin:-none}'); installing the lock with pip (slower)" >&2
+  echo "ensure_env: uv could not install the lock (pin: '${uv_pin:-none}'); installing it with pip (slower)" >&2
   "$venv/bin/python" -m pip install -q --no-deps -r "$lock" >&2
 fi
 "$venv/bin/python" -m pip install -q --no-deps --no-build-isolation -e "$root" >&2
