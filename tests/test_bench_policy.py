@@ -26,7 +26,10 @@ def _tiny(policy):
     from fq.policies.build import build_groot_n17, build_pi05
     adapter, _ = get_adapter(policy)
     build = {"groot_n17": build_groot_n17, "pi05": build_pi05}[policy]
-    return adapter, build("tiny", seed=0, **(getattr(adapter, "latency_build", None) or {}))
+    model = build("tiny", seed=0, **(getattr(adapter, "latency_build", None) or {}))
+    if hasattr(adapter, "latency_prepare"):  # as the benchmark does before it compiles the targets
+        adapter.latency_prepare(model)
+    return adapter, model
 
 
 def _steps(model) -> int:
@@ -40,7 +43,7 @@ def _expected_calls(policy, steps) -> dict:
     if policy == "pi05":
         return {"model.embed_prefix": 1, "model.paligemma_with_expert.paligemma.model.language_model.forward": 1,
                 "model.denoise_step": steps}
-    return {"backbone.forward": 1, "action_head.vl_self_attention.forward": 1,
+    return {"backbone.forward_with_layout": 1, "action_head.vl_self_attention.forward": 1,
             "action_head.get_action_with_features": 1}
 
 

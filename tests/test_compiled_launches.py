@@ -1,7 +1,7 @@
 """The GPU benchmark's launch check, on the CPU: with stand-ins for fq's kernels (custom ops that
 compute the reference math and count their calls), a compiled fq arm of each tiny policy launches
 exactly the quantized GEMMs ``quantized_gemm_shapes`` counts and one prologue per site input,
-graph breaks included (GR00T's backbone breaks in every decoder layer). A graph break between the
+graph breaks included. A graph break between the
 consumers of a fused site, or a merge pass that stopped merging, would make a stacked GEMM or a
 prologue run once per consumer; here that fails a test instead of a GPU run.
 

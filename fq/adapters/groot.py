@@ -150,11 +150,13 @@ class GrootN17Adapter(VLAAdapter):
     # cross-attention keys/values of vl_embeds, identical in every step, are computed once per
     # observation (fq.compile_passes merges them); the eager arm gets the same through
     # latency_prepare's memo.
-    compile_targets = (("backbone", "forward"), ("action_head.vl_self_attention", "forward"),
+    # The backbone's target is its layout forward (latency_prepare installs it: fq.adapters.qwen3_vl_layout):
+    # the observation's geometry once per layout, the tensor work one graph.
+    compile_targets = (("backbone", "forward_with_layout"), ("action_head.vl_self_attention", "forward"),
                        ("action_head", "get_action_with_features"))
     # --compile-scope whole: the backbone and the whole action head (feature encoding and the
     # denoising loop) as two graphs
-    compile_targets_whole = (("backbone", "forward"), ("action_head", "get_action"))
+    compile_targets_whole = (("backbone", "forward_with_layout"), ("action_head", "get_action"))
 
     def latency_observation(self, model, seed: int = 0) -> dict:
         from ..policies.build import make_observation
@@ -163,9 +165,13 @@ class GrootN17Adapter(VLAAdapter):
     def latency_prepare(self, model) -> str:
         """Same for every arm of the latency protocol (run after quantization), outputs unchanged:
         the backbone's key/value cache, never read, is not filled (a filled cache also makes
-        torch.compile re-specialise the attention once per layer); the DiT's cross-attention key
+        torch.compile re-specialise the attention once per layer); the backbone works out the
+        observation's geometry once per layout and runs the rest as tensor work alone
+        (:func:`fq.adapters.qwen3_vl_layout.install_layout_forward`); the DiT's cross-attention key
         and value projections of vl_embeds run once per observation, not once per step."""
         from ..memo import memoize_same_input
+        from .qwen3_vl_layout import install_layout_forward
+        install_layout_forward(model.backbone)
         n = 0
         for name, mod in model.action_head.model.named_modules():
             if getattr(mod, "is_cross_attention", False):
@@ -178,5 +184,6 @@ class GrootN17Adapter(VLAAdapter):
         for cfg in cfgs:
             if cfg is not None and hasattr(cfg, "use_cache"):
                 cfg.use_cache = False
-        return f"backbone use_cache=False; {n} cross-attention K/V projections once per observation"
+        return (f"backbone use_cache=False, layout forward; {n} cross-attention K/V projections once per "
+                f"observation")
 
