@@ -21,13 +21,13 @@ OTHER_NAMES = ["triton_poi_fused_add_mul_0", "triton_poi_fused_gelu_mul_prologue
                "void at::native::vectorized_elementwise_kernel<4, at::native::CUDAFunctor_add<float>>(...)"]
 
 
-def _tiny(policy):
+def _tiny(policy, prepare: bool = True):
     from fq.adapters.registry import get_adapter
     from fq.policies.build import build_groot_n17, build_pi05
     adapter, _ = get_adapter(policy)
     build = {"groot_n17": build_groot_n17, "pi05": build_pi05}[policy]
     model = build("tiny", seed=0, **(getattr(adapter, "latency_build", None) or {}))
-    if hasattr(adapter, "latency_prepare"):  # as the benchmark does before it compiles the targets
+    if prepare and hasattr(adapter, "latency_prepare"):  # as the benchmark does before it compiles the targets
         adapter.latency_prepare(model)
     return adapter, model
 
@@ -285,16 +285,17 @@ def test_profiling_failure_keeps_timing(monkeypatch):
 
 
 def test_groot_latency_prepare_keeps_actions_and_skips_the_cache():
-    """GR00T's latency preparation (every arm) turns off the backbone's unused key/value cache and
-    computes the DiT's cross-attention K/V of vl_embeds once per observation: the actions are
-    bit-identical, the language model is not asked to fill a cache, and each cross-attention
-    K/V projection computes once per observation instead of once per denoising step."""
+    """GR00T's latency preparation (every arm) turns off the backbone's unused key/value cache,
+    gives the backbone its layout forward and computes the DiT's cross-attention K/V of
+    vl_embeds once per observation: the actions are bit-identical, no decoder layer is handed a
+    cache, and each cross-attention K/V projection computes once per observation instead of once
+    per denoising step."""
     from fq.policies.build import make_noise, sample_actions
-    adapter, model = _tiny("groot_n17")
+    adapter, model = _tiny("groot_n17", prepare=False)
     obs, noise = adapter.latency_observation(model, 1), make_noise(model, 1, seed=2)
-    lm = model.backbone.model.model.language_model
+    layer0 = model.backbone.model.model.language_model.layers[0]
     seen = []
-    hook = lm.register_forward_pre_hook(lambda m, a, kw: seen.append(kw.get("use_cache")), with_kwargs=True)
+    hook = layer0.register_forward_pre_hook(lambda m, a, kw: seen.append(kw.get("past_key_values")), with_kwargs=True)
     cross = [m for m in model.action_head.model.modules() if getattr(m, "is_cross_attention", False)]
     assert cross
     computed = []
@@ -304,17 +305,20 @@ def test_groot_latency_prepare_keeps_actions_and_skips_the_cache():
     ref = sample_actions(model, obs, noise)
     steps = _steps(model)
     assert len(computed) == steps * len(cross)
+    assert seen and seen[-1] is not None         # lerobot's forward fills a cache nobody reads
     note = adapter.latency_prepare(model)
-    assert "use_cache=False" in note and f"{2 * len(cross)} cross-attention" in note
+    assert "use_cache=False" in note and "layout forward" in note and f"{2 * len(cross)} cross-attention" in note
+    assert getattr(type(model.backbone), "_fq_layout_forward", False)
     computed.clear()
+    seen.clear()
     out = sample_actions(model, obs, noise)
     assert len(computed) == len(cross)           # once per observation
     out2 = sample_actions(model, adapter.latency_observation(model, 3), noise)
     assert len(computed) == 2 * len(cross)       # a new observation computes afresh
     hook.remove()
     assert torch.equal(out, ref) and not torch.equal(out2, ref)
-    assert lm.config.use_cache is False
-    assert seen and seen[-1] in (None, False)
+    assert model.backbone.model.model.language_model.config.use_cache is False
+    assert len(seen) == 2 and all(c is None for c in seen)
 
 
 def test_memo_is_bypassed_while_compiling():
@@ -388,23 +392,22 @@ def test_quantized_gemm_shapes_counts_one_launch_per_fused_site(rng):
     assert all(not m._forward_pre_hooks for m in model)  # hooks removed
 
 
-def test_groot_fq_arm_compiles_no_more_graphs_than_the_float_control():
-    """The backbone has graph breaks in every decoder layer, so each layer's code is one frame
-    reused for all layers; a fused consumer guarded on anything per-layer (its name was) would
-    recompile it per layer (on the H100: up to Dynamo's limit, then eager)."""
+def test_groot_compiled_arms_are_one_graph_per_target_without_breaks():
+    """With the backbone's layout forward, each compile target of both arms is one graph with no
+    break (stock lerobot/transformers code broke inside every decoder layer, 39 graphs at the full
+    depth); the fq arm compiles exactly the float control's graphs."""
+    from fq.adapters.registry import get_adapter
     from fq.bench.policy import run
-    graphs = {}
+    adapter, _ = get_adapter("groot_n17")
     for arm in ("compiled_bf16", "fq_w4a4"):
         res = run("groot_n17", [arm], size="tiny", device="cpu", warmup=1, iterations=1, out_dir=None,
                   compile_mode="default", compile_backend="eager", profile_calls=0)
         r = res["arms"][arm]
         assert "error" not in r, r
         cs = r["compile_stats"]  # this arm's own counts (the counters are cleared before it compiles)
-        graphs[arm] = cs["unique_graphs"]
-        # the backbone's breaks are counted with their reasons; no CUDA graphs on the eager backend
-        assert cs["graph_breaks"] > 0 and sum(cs["graph_break_reasons"].values()) <= cs["graph_breaks"], cs
+        assert cs["graph_breaks"] == 0 and not cs["graph_break_reasons"], cs
+        assert cs["unique_graphs"] == len(adapter.compile_targets), cs
         assert cs["cudagraph_skips"] == cs["cudagraph_partitions"] == cs["cudagraph_non_static_inputs"] == 0, cs
-    assert 0 < graphs["fq_w4a4"] <= graphs["compiled_bf16"], graphs
 
 
 def test_each_arm_frees_the_previous_arms_policy_before_it_loads(monkeypatch):
