@@ -78,7 +78,8 @@ class LayoutForward:
         mask = vl_input["attention_mask"]
         cfg = self.model.config
         types = (ids == cfg.image_token_id).to(torch.int64) + 2 * (ids == cfg.video_token_id).to(torch.int64)
-        flat = torch.cat([grid.reshape(-1).to(torch.int64), types.reshape(-1), mask.reshape(-1).to(torch.int64)])
+        flat = torch.cat([grid.reshape(-1).to(ids.device, torch.int64), types.reshape(-1),
+                          mask.reshape(-1).to(ids.device, torch.int64)])
         w = self.visual.pos_embed.weight
         return (tuple(ids.shape), tuple(grid.shape), tuple(flat.cpu().tolist()), w.data_ptr(), w._version,
                 str(ids.device))
