@@ -264,7 +264,8 @@ for f in sorted(Path(f) for f in glob.glob(str(root / OVERHEAD_GLOB))):
 orows = []
 for pol, doc in newest_overhead.items():
     for arm, r in doc["arms"].items():
-        parts = {name.split(".")[-2] if name.endswith(".forward") else name.split(".")[-1]: c["min"]
+        # a forward (forward, forward_with_layout) is named by its module, other methods by themselves
+        parts = {name.split(".")[-2] if name.split(".")[-1].startswith("forward") else name.split(".")[-1]: c["min"]
                  for name, c in r["components"].items()}
         parts["rest"] = r["rest_ms"]["min"]
         for target, ms in parts.items():
