@@ -26,6 +26,7 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "policy").mkdir()
     (work / "gpu.txt").write_text(f"name, compute_cap, driver_version\n{device}, 9.0, 580.1\n")
     (work / "tests.log").write_text("200 passed in 30.1s\n")
+    (work / "layout-tests.log").write_text("3 passed in 41.0s\n")
     (work / "sweep-m41" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
     (work / "sweep-m41.log").write_text("sweep 4 41 1536 1536 kind 9 3.4 us\n")
     (work / "sweep-w4a16").mkdir()
@@ -52,7 +53,7 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
     out, tdir = tmp_path / "bench", tmp_path / "tuning"
     filed = cl.collect(_lease(tmp_path), "f00dbee", "2026-12-18", out, ship_table=True, tuning_dir=tdir)
     names = sorted(p.name for p in filed if p.parent == out)
-    assert names == ["gpu-tests-h100-2026-12-18.log", "policy-pi05-NVIDIA_H100-2026-12-18-guards.json",
+    assert names == ["gpu-tests-h100-2026-12-18.log", "gpu-tests-layout-h100-2026-12-18.log", "policy-pi05-NVIDIA_H100-2026-12-18-guards.json",
                      "policy-pi05-NVIDIA_H100-2026-12-18.json",
                      "policy-pi05-h100-2026-12-18-guards.log", "policy-pi05-h100-2026-12-18.log",
                      "sweep-m41-h100-2026-12-18.json", "sweep-m41-h100-2026-12-18.log",

@@ -37,7 +37,7 @@ if [[ "$mode" == test || "$mode" == all ]]; then
     fi
   done
   echo "$skip" > "$OUT/skip_kinds"
-  FQ_GPU_SKIP_KINDS="$skip" timeout "${TEST_TIMEOUT:-420}" "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu "$@" \
+  FQ_GPU_SKIP_KINDS="$skip" timeout "${TEST_TIMEOUT:-420}" "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu/test_kernels.py "$@" \
     2>&1 | tail -40 | tee "$OUT/tests.log"
 fi
 if [[ "$mode" == bench || "$mode" == all ]]; then

@@ -3,7 +3,8 @@
     python tools/device/collect_lease.py LEASE.tgz --commit HASH [--date YYYY-MM-DD] [--ship-table]
 
 Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself does
-not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log, each sweep's
+not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log (the layout
+forward's gpu-tests-layout-<device>-<date>.log), each sweep's
 JSON and log sweep-m<M>-<device>-<date>.json/.log (the W4A16 ones sweep-w4a16-...), the dispatch
 table tuning-<device>-<date>.json, the kernel and policy benchmark JSONs keep their own names; the
 policy logs and the Chrome traces of the profiled calls get device and date
@@ -91,6 +92,8 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
 
         if (work / "tests.log").is_file():
             put(work / "tests.log", f"gpu-tests-{slug}-{date}.log")
+        if (work / "layout-tests.log").is_file():  # GR00T's backbone layout forward on CUDA
+            put(work / "layout-tests.log", f"gpu-tests-layout-{slug}-{date}.log")
         for d in sorted(work.glob("sweep-*")):
             m = re.fullmatch(r"sweep-(m\d+|w4a16)", d.name)
             if m and d.is_dir():
