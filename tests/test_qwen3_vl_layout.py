@@ -28,7 +28,9 @@ def _stock(model):
 
 @pytest.fixture(scope="module", params=[torch.float32, torch.bfloat16], ids=["fp32", "bf16"])
 def model(request):
-    m = build_groot_n17("tiny", seed=random.Random().randrange(1 << 16))
+    seed = random.Random().randrange(1 << 16)  # fresh weights each run; failures name the seeds
+    m = build_groot_n17("tiny", seed=seed)
+    m._test_seed = seed
     m.backbone.to(request.param)
     for cfg in (m.backbone.model.config, m.backbone.model.config.text_config):
         cfg.use_cache = False  # as the latency protocol runs it (a cache is never read)
@@ -50,8 +52,8 @@ def test_layout_forward_equals_stock_forward_bitwise(model, layout):
     assert set(got) == set(want)
     for k in want:
         assert got[k].dtype == want[k].dtype and got[k].shape == want[k].shape, k
-        assert torch.equal(got[k], want[k]), f"{k} differs (seed {seed}): max |d| " \
-            f"{(got[k].float() - want[k].float()).abs().max().item()}"
+        assert torch.equal(got[k], want[k]), (f"{k} differs (weights seed {model._test_seed}, input seed {seed}): "
+                                              f"max |d| {(got[k].float() - want[k].float()).abs().max().item()}")
         assert torch.equal(again[k], want[k]), k
     assert torch.isfinite(want["backbone_features"].float()).all()
 
