@@ -50,3 +50,21 @@ def test_unknown_arm_or_depth_is_refused():
         run("pi05", ["eager_bf16"], depth="tiny")
     with pytest.raises(ValueError, match="depth"):
         tiny_spec("pi05", "half")
+
+
+@pytest.mark.slow
+def test_forwards_both_times_the_engine_and_the_stock_forwards_in_the_same_rounds(tmp_path):
+    """GR00T with its backbone's layout forward and with lerobot's own, side by side: the stock
+    arm compiles lerobot's backbone forward (graph breaks in transformers' code), the engine arm
+    the layout forward (one graph per target, no break)."""
+    from fq.bench.overhead import run
+    res = run("groot_n17", ["compiled_bf16"], calls=2, repeats=1, rounds=1, depth="tiny", forwards="both",
+              out_dir=tmp_path)
+    assert (tmp_path / f"overhead-groot_n17-tiny_depth-both_forwards-cpu-{res['date']}.json").is_file()
+    engine, stock = res["arms"]["compiled_bf16"], res["arms"]["compiled_bf16@stock"]
+    assert "backbone.forward_with_layout" in engine["components"] and "backbone.forward" in stock["components"]
+    assert engine["compile_stats"]["graph_breaks"] == 0 and engine["compile_stats"]["unique_graphs"] == 3
+    assert stock["compile_stats"]["graph_breaks"] > 0 and stock["compile_stats"]["unique_graphs"] > 3
+    assert stock["stand_in_calls_while_timed"] == engine["stand_in_calls_while_timed"] == 0
+    with pytest.raises(ValueError, match="forwards"):
+        run("groot_n17", ["compiled_bf16"], depth="tiny", forwards="some")

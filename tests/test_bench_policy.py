@@ -506,3 +506,23 @@ def test_kernel_profile_times_from_a_cuda_only_pass_and_traces_in_a_second(monke
     passes.clear()
     out = bp.profile_kernels(lambda: calls.append(1), torch.device("cuda"))
     assert len(passes) == 1 and "timeline_cpu_profiled" not in out and "trace" not in out
+
+
+def test_stock_forwards_map_the_targets_back_and_keep_lerobots_backbone(tmp_path):
+    """--stock-forwards: every arm with lerobot's backbone forward (its compile target back to
+    ``backbone.forward``), recorded under its own file name."""
+    from fq.adapters.registry import get_adapter
+    from fq.bench.policy import latency_targets, run, target_name
+    adapter, _ = get_adapter("groot_n17")
+    assert [target_name(*t) for t in latency_targets(adapter, "components", False)][0] == "backbone.forward"
+    assert latency_targets(adapter, "whole", True)[0] == ("backbone", "forward_with_layout")
+    pi05, _ = get_adapter("pi05")  # no engine-style forwards: the same targets either way
+    assert latency_targets(pi05, "components", False) == latency_targets(pi05, "components", True)
+    with pytest.raises(ValueError, match="compile_scope"):
+        latency_targets(adapter, "some")
+    res = run("groot_n17", ["compiled_bf16"], size="tiny", device="cpu", warmup=1, iterations=1, out_dir=tmp_path,
+              compile_mode="default", compile_backend="eager", profile_calls=0, engine_forwards=False)
+    r = res["arms"]["compiled_bf16"]
+    assert "error" not in r, r
+    assert "lerobot's forward" in r["prepared"] and r["compile_stats"]["graph_breaks"] > 0
+    assert res["engine_forwards"] is False and "stock_forwards" in res["written"]

@@ -157,21 +157,25 @@ class GrootN17Adapter(VLAAdapter):
     # --compile-scope whole: the backbone and the whole action head (feature encoding and the
     # denoising loop) as two graphs
     compile_targets_whole = (("backbone", "forward_with_layout"), ("action_head", "get_action"))
+    # what a target is with lerobot's own forwards (fq.bench ... --stock-forwards: the A/B of the layout forward)
+    stock_targets = {("backbone", "forward_with_layout"): ("backbone", "forward")}
 
     def latency_observation(self, model, seed: int = 0) -> dict:
         from ..policies.build import make_observation
         return make_observation(model, batch=1, seed=seed, n_images=2)
 
-    def latency_prepare(self, model) -> str:
+    def latency_prepare(self, model, engine_forwards: bool = True) -> str:
         """Same for every arm of the latency protocol (run after quantization), outputs unchanged:
         the backbone's key/value cache, never read, is not filled (a filled cache also makes
         torch.compile re-specialise the attention once per layer); the backbone works out the
         observation's geometry once per layout and runs the rest as tensor work alone
         (:func:`fq.adapters.qwen3_vl_layout.install_layout_forward`); the DiT's cross-attention key
-        and value projections of vl_embeds run once per observation, not once per step."""
+        and value projections of vl_embeds run once per observation, not once per step.
+        ``engine_forwards=False`` keeps lerobot's backbone forward (the layout forward's A/B)."""
         from ..memo import memoize_same_input
         from .qwen3_vl_layout import install_layout_forward
-        install_layout_forward(model.backbone)
+        if engine_forwards:
+            install_layout_forward(model.backbone)
         n = 0
         for name, mod in model.action_head.model.named_modules():
             if getattr(mod, "is_cross_attention", False):
@@ -184,6 +188,6 @@ class GrootN17Adapter(VLAAdapter):
         for cfg in cfgs:
             if cfg is not None and hasattr(cfg, "use_cache"):
                 cfg.use_cache = False
-        return (f"backbone use_cache=False, layout forward; {n} cross-attention K/V projections once per "
-                f"observation")
+        forward = "layout forward" if engine_forwards else "lerobot's forward"
+        return f"backbone use_cache=False, {forward}; {n} cross-attention K/V projections once per observation"
 

@@ -1,6 +1,7 @@
 """The CPU's own work in a compiled observation-to-action call, measured without a GPU.
 
     python -m fq.bench overhead --policy pi05 [--arms compiled_bf16,fq_w4a4,fq_w8a8] [--guards all]
+                                [--forwards engine|stock|both]
 
 On the GPU a compiled call is CUDA-graph replays with CPU work between and before them:
 Dynamo's guard checks at every call of a compiled target, and the Python glue between the
@@ -30,7 +31,8 @@ from pathlib import Path
 import torch
 
 from ..report import checkout_commit
-from .policy import GUARDS, PRESET_OF, REPO, compile_model, compile_stats, fast_build_preset, profile_components
+from .policy import (GUARDS, PRESET_OF, REPO, compile_model, compile_stats, fast_build_preset, latency_targets,
+                     prepare_for_latency, profile_components)
 
 ARMS = ("compiled_bf16", "fq_w4a4", "fq_w8a8")
 
@@ -65,7 +67,7 @@ def _returns_first_outputs(gm, example_inputs):
     return lambda *args: out
 
 
-def _build(policy: str, arm: str, seed: int, depth: str = "full"):
+def _build(policy: str, arm: str, seed: int, depth: str = "full", engine_forwards: bool = True):
     from ..adapters.base import LoadedPolicy
     from ..adapters.registry import get_adapter
     from ..policies.build import build_groot_n17, build_pi05, make_noise, make_observation, sample_actions
@@ -85,8 +87,7 @@ def _build(policy: str, arm: str, seed: int, depth: str = "full"):
         fuse_site_gemms(model)
         set_backend(model, "kernel")
     sample_actions(model, obs, noise)  # the eager call that makes the fq consumers' launch plans
-    if hasattr(adapter, "latency_prepare"):
-        adapter.latency_prepare(model)
+    prepare_for_latency(adapter, model, engine_forwards)
     return adapter, model, (lambda: sample_actions(model, obs, noise))
 
 
@@ -97,17 +98,19 @@ def _uncompile(model, targets) -> None:
         (model.get_submodule(path) if path else model).__dict__.pop(method, None)
 
 
-def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str) -> dict:
+def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, targets=None) -> dict:
     """One built arm: compile its targets (outputs cached), then CPU ms per observation-to-action
     call in each compile target, in the rest (glue) and in the whole call, each the minimum and
     the median over ``repeats`` of the mean over ``calls`` calls, the garbage collector off while
-    timed. The compiled wrappers are removed afterwards."""
+    timed. The compiled wrappers are removed afterwards. ``targets``: the compile targets (default:
+    the adapter's)."""
     from torch._dynamo.utils import counters
 
     from ._standins import CALLS
+    targets = adapter.compile_targets if targets is None else targets
     torch._dynamo.reset()
     counters.clear()
-    compile_model(model, adapter.compile_targets, "default", backend=_returns_first_outputs, guards=guards)
+    compile_model(model, targets, "default", backend=_returns_first_outputs, guards=guards)
     try:
         for _ in range(3):
             call()
@@ -116,13 +119,13 @@ def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str) 
         gc.collect()
         gc.disable()
         try:
-            runs = [profile_components(model, adapter.compile_targets, call, calls, torch.device("cpu"))
+            runs = [profile_components(model, targets, call, calls, torch.device("cpu"))
                     for _ in range(repeats)]
         finally:
             gc.enable()
         kernel_calls = sum(CALLS.values())
     finally:
-        _uncompile(model, adapter.compile_targets)
+        _uncompile(model, targets)
         torch._dynamo.reset()
 
     def agg(xs):
@@ -147,20 +150,28 @@ def _best(rounds: list[dict]) -> dict:
     return best
 
 
+FORWARDS = ("engine", "stock", "both")
+
+
 def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, rounds: int = 2, guards: str = "all",
-        seed: int = 0, depth: str = "full", out_dir: Path | None = None) -> dict:
+        seed: int = 0, depth: str = "full", forwards: str = "engine", out_dir: Path | None = None) -> dict:
     """Every arm built first, then ``rounds`` rounds that compile and time each arm in turn.
-    ``depth``: the tiny policy at the full model's layer counts, or at its own (tests)."""
+    ``depth``: the tiny policy at the full model's layer counts, or at its own (tests).
+    ``forwards``: "engine" (the adapters' engine-style forwards, as the GPU benchmark runs them),
+    "stock" (lerobot's own) or "both": every arm twice, the stock one named ``<arm>@stock``, in
+    the same rounds (the A/B of those forwards)."""
     from ._standins import stand_in_kernels
     if guards not in GUARDS:
         raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
+    if forwards not in FORWARDS:
+        raise ValueError(f"forwards must be one of {', '.join(FORWARDS)}, got {forwards!r}")
     bad = [a for a in arms if a not in ARMS]
     if bad:
         raise ValueError(f"unknown arm(s) {', '.join(bad)} (known: {', '.join(ARMS)})")
     result = {"benchmark": "overhead", "policy": policy, "depth": depth, "spec": repr(tiny_spec(policy, depth)),
               "device": "cpu", "cpu": platform.processor() or platform.machine(),
               "date": _dt.date.today().isoformat(), "commit": checkout_commit(), "torch": torch.__version__,
-              "guards": guards, "calls": calls, "repeats": repeats, "rounds": rounds,
+              "guards": guards, "forwards": forwards, "calls": calls, "repeats": repeats, "rounds": rounds,
               "note": "fq kernels replaced by CPU stand-ins; compiled graphs return cached outputs: only "
                       "Dynamo's per-call work and the glue between compile targets are timed (one thread)",
               "arms": {}}
@@ -168,14 +179,17 @@ def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, roun
     torch.set_num_threads(1)  # the host thread that issues a compiled call is one thread
     try:
         with stand_in_kernels():
-            built = {arm: _build(policy, arm, seed, depth) for arm in arms}
-            by_round: dict[str, list] = {arm: [] for arm in arms}
+            variants = [(arm if engine or forwards == "stock" else f"{arm}@stock", arm, engine) for engine in
+                        {"engine": (True,), "stock": (False,), "both": (True, False)}[forwards] for arm in arms]
+            built = {label: _build(policy, arm, seed, depth, engine) for label, arm, engine in variants}
+            by_round: dict[str, list] = {label: [] for label, _, _ in variants}
             for i in range(rounds):
-                for arm in arms:
-                    adapter, model, call = built[arm]
-                    by_round[arm].append(measure_arm(adapter, model, call, calls=calls, repeats=repeats,
-                                                     guards=guards))
-                    print(json.dumps({"round": i, arm: by_round[arm][-1]["call_ms"]}), flush=True)
+                for label, _, engine in variants:
+                    adapter, model, call = built[label]
+                    targets = latency_targets(adapter, "components", engine)
+                    by_round[label].append(measure_arm(adapter, model, call, calls=calls, repeats=repeats,
+                                                       guards=guards, targets=targets))
+                    print(json.dumps({"round": i, label: by_round[label][-1]["call_ms"]}), flush=True)
     finally:
         torch.set_num_threads(threads)
     result["arms"] = {arm: _best(rs) for arm, rs in by_round.items()}
@@ -187,7 +201,8 @@ def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, roun
         out_dir.mkdir(parents=True, exist_ok=True)
         g = "" if guards == "all" else f"-guards_{guards}"
         d = "" if depth == "full" else f"-{depth}_depth"
-        path = out_dir / f"overhead-{policy}{d}{g}-cpu-{result['date']}.json"
+        f = "" if forwards == "engine" else f"-{forwards}_forwards"
+        path = out_dir / f"overhead-{policy}{d}{g}{f}-cpu-{result['date']}.json"
         path.write_text(json.dumps(result, indent=1, default=str))
         result["written"] = str(path)
     print(table(result))
@@ -231,8 +246,11 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--depth", default="full", choices=["full", "tiny"],
                    help="layer counts of the tiny policy: the full model's (default) or the tiny ones")
+    p.add_argument("--forwards", default="engine", choices=FORWARDS,
+                   help="the adapters' engine-style forwards (default, as the GPU benchmark), lerobot's own, "
+                        "or both in the same rounds (arms named <arm>@stock)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), calls=a.calls, repeats=a.repeats, rounds=a.rounds, guards=a.guards, seed=a.seed,
-        depth=a.depth, out_dir=Path(a.out))
+        depth=a.depth, forwards=a.forwards, out_dir=Path(a.out))
     return 0

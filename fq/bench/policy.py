@@ -127,6 +127,26 @@ def compile_stats() -> dict:
             "cudagraph_non_static_inputs": int(counters["inductor"]["cudagraph_recorded_non_static_inputs"])}
 
 
+def latency_targets(adapter, scope: str = "components", engine_forwards: bool = True) -> tuple:
+    """The adapter's compile targets (``scope`` "components" or "whole"); with
+    ``engine_forwards=False`` each target an adapter's engine-style forward replaces is the
+    method of lerobot's own forward it stands for (``adapter.stock_targets``)."""
+    if scope not in ("components", "whole"):
+        raise ValueError(f"compile_scope must be 'components' or 'whole', got {scope!r}")
+    targets = tuple(getattr(adapter, "compile_targets" if scope == "components" else "compile_targets_whole", ()))
+    if not engine_forwards:
+        stock = getattr(adapter, "stock_targets", {})
+        targets = tuple(stock.get(t, t) for t in targets)
+    return targets
+
+
+def prepare_for_latency(adapter, model, engine_forwards: bool = True) -> str | None:
+    """The adapter's ``latency_prepare`` (identical in every arm, after quantization), if it has one."""
+    if not hasattr(adapter, "latency_prepare"):
+        return None
+    return adapter.latency_prepare(model) if engine_forwards else adapter.latency_prepare(model, engine_forwards=False)
+
+
 def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:
     """Wrap each (submodule path, method) the adapter names with torch.compile (``backend``
     passed through: "eager" traces with dynamo only, for fast checks). ``guards``: "all" keeps
@@ -424,7 +444,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
         compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
         fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None,
-        guards: str = "all") -> dict:
+        guards: str = "all", engine_forwards: bool = True) -> dict:
     """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
@@ -433,7 +453,9 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     adapter's ``compile_targets``; "whole" its ``compile_targets_whole`` (fewer, larger graphs:
     no eager code between them, longer compiles). ``trace_dir``: the kernel profile of each arm
     also writes its Chrome trace there (``trace-<policy>-<arm>.json.gz``). ``guards``: see
-    :func:`compile_model` (the same for every compiled arm)."""
+    :func:`compile_model` (the same for every compiled arm). ``engine_forwards=False``: lerobot's
+    own forwards where the adapter has an engine-style one (GR00T's backbone layout forward), in
+    every arm: the A/B of those forwards."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import SiteWeightOnly, fuse_site_gemms, kernel_reference_agreement, set_backend
@@ -445,9 +467,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     dev = torch.device(device)
     dtype = torch.bfloat16 if dev.type == "cuda" else torch.float32
     adapter, _ = get_adapter(policy)
-    if compile_scope not in ("components", "whole"):
-        raise ValueError(f"compile_scope must be 'components' or 'whole', got {compile_scope!r}")
-    targets = getattr(adapter, "compile_targets" if compile_scope == "components" else "compile_targets_whole", ())
+    targets = latency_targets(adapter, compile_scope, engine_forwards)
     result = {"policy": policy, "size": size, "device": torch.cuda.get_device_name(0) if dev.type == "cuda" else platform.processor() or "cpu",
               "date": _dt.date.today().isoformat(), "commit": checkout_commit(), "torch": torch.__version__, "dtype": str(dtype),
               "protocol": {**proto, "warmup": warmup, "iterations": iterations},
@@ -458,6 +478,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     result["compile_scope"] = compile_scope
     _check_guards(guards)  # before any arm is built
     result["guards"] = guards
+    result["engine_forwards"] = engine_forwards
     result["compile_targets"] = [target_name(p, m) for p, m in targets]
     for arm in arms:
         if arm not in ARMS:
@@ -505,8 +526,9 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 out = sample_actions(model, obs, noise).float()
                 rec["gate"]["actions_rel_l2"] = float((out - ref).norm() / ref.norm().clamp_min(1e-30))
                 rec["gemm_shapes"] = quantized_gemm_shapes(model, lambda: sample_actions(model, obs, noise))
-            if hasattr(adapter, "latency_prepare"):  # identical in every arm, after quantization
-                rec["prepared"] = adapter.latency_prepare(model)
+            prepared = prepare_for_latency(adapter, model, engine_forwards)  # every arm, after quantization
+            if prepared is not None:
+                rec["prepared"] = prepared
             torch.set_float32_matmul_precision(fp32_matmul)
             compiled = arm != "eager_bf16" and compile_mode != "none"
             if compiled:
@@ -555,12 +577,13 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
 
 
 def _write(result: dict, out_dir: Path | None, partial: bool) -> None:
-    """results/bench/policy-<policy>-<device>-<date>.json (rewritten after every arm)."""
+    """results/bench/policy-<policy>[-stock_forwards]-<device>-<date>.json (rewritten after every arm)."""
     if out_dir is None:
         return
     out_dir.mkdir(parents=True, exist_ok=True)
     size = "" if result.get("size", "full") == "full" else f"-{result['size']}"
-    name = f"policy-{result['policy']}{size}-{result['device'].replace(' ', '_')}-{result['date']}.json"
+    stock = "" if result.get("engine_forwards", True) else "-stock_forwards"
+    name = f"policy-{result['policy']}{size}{stock}-{result['device'].replace(' ', '_')}-{result['date']}.json"
     result["partial"] = partial
     (out_dir / name).write_text(json.dumps(result, indent=1, default=str))
     result["written"] = str(out_dir / name)
@@ -696,6 +719,9 @@ def main(argv=None) -> int:
     p.add_argument("--guards", default="all", choices=GUARDS,
                    help="Dynamo guards of every compiled arm: all, or tensors only (no per-call re-check of "
                         "module attributes: the fq modules add guards per site)")
+    p.add_argument("--stock-forwards", action="store_true",
+                   help="every arm with lerobot's own forwards where the adapter has an engine-style one "
+                        "(GR00T's backbone layout forward): their A/B")
     p.add_argument("--profile-calls", type=int, default=5,
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
@@ -704,5 +730,5 @@ def main(argv=None) -> int:
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
         fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope, guards=a.guards,
-        profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None)
+        engine_forwards=not a.stock_forwards, profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None)
     return 0
