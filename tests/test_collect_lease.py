@@ -43,6 +43,10 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "policy-guards" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
     (work / "policy-guards" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
         json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234", "guards": "tensors"}))
+    (work / "policy-stock").mkdir()  # GR00T with lerobot's own backbone forward (lease.sh part "stock")
+    (work / "policy-stock" / "policy-groot_n17.log").write_text("groot_n17 rc=0\n")
+    (work / "policy-stock" / "policy-groot_n17-stock_forwards-NVIDIA_H100-2026-12-18.json").write_text(
+        json.dumps({"policy": "groot_n17", "arms": {}, "engine_forwards": False}))
     tgz = tmp_path / name
     with tarfile.open(tgz, "w:gz") as tf:
         tf.add(work, arcname=".")
@@ -53,7 +57,9 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
     out, tdir = tmp_path / "bench", tmp_path / "tuning"
     filed = cl.collect(_lease(tmp_path), "f00dbee", "2026-12-18", out, ship_table=True, tuning_dir=tdir)
     names = sorted(p.name for p in filed if p.parent == out)
-    assert names == ["gpu-tests-h100-2026-12-18.log", "gpu-tests-layout-h100-2026-12-18.log", "policy-pi05-NVIDIA_H100-2026-12-18-guards.json",
+    assert names == ["gpu-tests-h100-2026-12-18.log", "gpu-tests-layout-h100-2026-12-18.log",
+                     "policy-groot_n17-h100-2026-12-18-stock.log",
+                     "policy-groot_n17-stock_forwards-NVIDIA_H100-2026-12-18.json", "policy-pi05-NVIDIA_H100-2026-12-18-guards.json",
                      "policy-pi05-NVIDIA_H100-2026-12-18.json",
                      "policy-pi05-h100-2026-12-18-guards.log", "policy-pi05-h100-2026-12-18.log",
                      "sweep-m41-h100-2026-12-18.json", "sweep-m41-h100-2026-12-18.log",

@@ -9,7 +9,9 @@
 #    (tools/device/policy_bench.sh; POLICIES, default "groot_n17 pi05").
 # 4. (PARTS with "bench") the kernel benchmark's main table with that table installed;
 # 5. (PARTS with "guards") pi0.5's compiled BF16 and W4A4 arms with --guards tensors;
-# 6. (PARTS with "layout") GR00T's backbone layout forward on the GPU (tests/gpu/test_layout_forward.py).
+# 6. (PARTS with "layout") GR00T's backbone layout forward on the GPU (tests/gpu/test_layout_forward.py);
+# 7. (PARTS with "stock") GR00T's compiled BF16 arm with lerobot's own backbone forward (--stock-forwards):
+#    the layout forward's A/B, beside part 3's GR00T record.
 # PARTS (default "tests sweep policy guards layout") picks the parts, SWEEP_MS (default "50 41") the token counts
 # swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to
 # start from (the sweep merges into a copy of it).
@@ -79,5 +81,10 @@ if [[ "$parts" == *" layout "* && $(left) -ge 60 ]]; then
   timeout $(( $(left) - 10 )) python3 -m pytest -q -p no:cacheprovider -rfEs tests/gpu/test_layout_forward.py \
     > "$WORK/layout-tests.log" 2>&1
   echo "layout tests rc=$? at $(( $(date +%s) - t0 ))s"; tail -5 "$WORK/layout-tests.log"
+fi
+# 7. (PARTS with "stock") the A/B of the layout forward: compiled BF16 GR00T with lerobot's forward
+if [[ "$parts" == *" stock "* && $(left) -ge 150 ]]; then
+  OUT="$WORK/policy-stock" ARMS="${STOCK_ARMS:-compiled_bf16}" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
+    EXTRA="--stock-forwards" tools/device/policy_bench.sh groot_n17
 fi
 echo "lease done at $(( $(date +%s) - t0 ))s"
