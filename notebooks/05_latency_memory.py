@@ -255,10 +255,10 @@ else:
 # before every denoising step) this time is latency. Absolute values are the recording machine's.
 
 # %%
-newest_overhead = {}  # the newest full-depth, all-guards run per policy
+newest_overhead = {}  # the newest full-depth, all-guards run per policy, with the engine forwards
 for f in sorted(Path(f) for f in glob.glob(str(root / OVERHEAD_GLOB))):
     doc = json.loads(f.read_text())
-    if doc.get("depth", "full") == "full" and doc.get("guards") == "all" and \
+    if doc.get("depth", "full") == "full" and doc.get("guards") == "all" and doc.get("forwards", "engine") == "engine" and \
             doc.get("date", "") >= newest_overhead.get(doc["policy"], {}).get("date", ""):
         newest_overhead[doc["policy"]] = doc
 orows = []
