@@ -27,8 +27,9 @@ def _tiny(policy, prepare: bool = True):
     adapter, _ = get_adapter(policy)
     build = {"groot_n17": build_groot_n17, "pi05": build_pi05}[policy]
     model = build("tiny", seed=0, **(getattr(adapter, "latency_build", None) or {}))
-    if prepare and hasattr(adapter, "latency_prepare"):  # as the benchmark does before it compiles the targets
-        adapter.latency_prepare(model)
+    if prepare:  # as the benchmark does before it compiles the targets
+        from fq.bench.policy import prepare_for_latency
+        prepare_for_latency(adapter, model)
     return adapter, model
 
 

@@ -1,9 +1,9 @@
 """The GPU benchmark's launch check, on the CPU: with stand-ins for fq's kernels (custom ops that
 compute the reference math and count their calls), a compiled fq arm of each tiny policy launches
-exactly the quantized GEMMs ``quantized_gemm_shapes`` counts and one prologue per site input,
-graph breaks included. A graph break between the
-consumers of a fused site, or a merge pass that stopped merging, would make a stacked GEMM or a
-prologue run once per consumer; here that fails a test instead of a GPU run.
+exactly the quantized GEMMs ``quantized_gemm_shapes`` counts and one prologue per site input.
+A graph break between the consumers of a fused site, or a merge pass that stopped merging, would
+make a stacked GEMM or a prologue run once per consumer; here that fails a test instead of a GPU
+run.
 
 The compiled targets go through aot_autograd with fq's merge pass on the forward graph (what
 Inductor's post-grad pass does in the benchmark), so no code is generated and the check takes
@@ -45,7 +45,8 @@ def _gemm_launches(calls) -> dict:
                                         ("pi05", "fq_w8a8")])
 def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, stand_in_kernels):
     from fq.adapters.registry import get_adapter
-    from fq.bench.policy import PRESET_OF, _load, compile_model, fast_build_preset, quantized_gemm_shapes
+    from fq.bench.policy import (PRESET_OF, _load, compile_model, fast_build_preset, prepare_for_latency,
+                                 quantized_gemm_shapes)
     from fq.policies.build import make_noise, make_observation, sample_actions
     from fq.qlinear import fuse_site_gemms, set_backend
     from fq.recipe import quantize
@@ -68,8 +69,7 @@ def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, stand_in_
     eager_prologues = stand_in_kernels["prologue"]
     assert eager_prologues > 0
     torch.testing.assert_close(eager, ref, rtol=0, atol=0)  # the stand-ins compute the reference
-    if hasattr(adapter, "latency_prepare"):
-        adapter.latency_prepare(model)
+    prepare_for_latency(adapter, model)
     torch._dynamo.reset()
     compile_model(model, adapter.compile_targets, "default", backend=_merging_backend())
     sample_actions(model, obs, noise)  # compiles

@@ -37,6 +37,7 @@ import torch
 from torch import nn
 
 LAYOUT_CACHE_SIZE = 8
+IMAGE_INPUTS = ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")  # what the backbone reads
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,7 +90,7 @@ class LayoutForward:
             if key in vl_input:
                 raise NotImplementedError(f"the layout forward of the GR00T backbone takes images only; "
                                           f"the observation has '{key}'")
-        for key in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw"):
+        for key in IMAGE_INPUTS:
             if key not in vl_input:
                 raise KeyError(f"the GR00T backbone's input has no '{key}'")
         cache = self.__dict__.setdefault("_fq_layouts", OrderedDict())
@@ -118,7 +119,7 @@ class LayoutForward:
                              f"{rows} give {n_tokens}")
         rot = visual.rot_pos_emb(grid).reshape(n_tokens * merge * merge, -1)
         emb = torch.cat((rot, rot), dim=-1)
-        model_input = {k: vl_input[k] for k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
+        model_input = {k: vl_input[k] for k in IMAGE_INPUTS}
         self._ensure_mm_token_type_ids(model_input)
         self._ensure_legacy_qwen3_position_ids(model_input)
         position_ids = model_input.get("position_ids")

@@ -144,7 +144,7 @@ def prepare_for_latency(adapter, model, engine_forwards: bool = True) -> str | N
     """The adapter's ``latency_prepare`` (identical in every arm, after quantization), if it has one."""
     if not hasattr(adapter, "latency_prepare"):
         return None
-    return adapter.latency_prepare(model) if engine_forwards else adapter.latency_prepare(model, engine_forwards=False)
+    return adapter.latency_prepare(model, engine_forwards=engine_forwards)
 
 
 def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:

@@ -126,9 +126,10 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
             put(j, j.name, json_commit=True)
         # the policy runs: as the protocol says, (lease.sh part "guards") with tensor guards only, and
         # (part "stock") with lerobot's own forwards (their JSON names say so already)
-        for sub, tag in (("policy", ""), ("policy-guards", "-guards"), ("policy-stock", "-stock")):
+        for sub, tag, json_tag in (("policy", "", ""), ("policy-guards", "-guards", "-guards"),
+                                   ("policy-stock", "-stock", "")):
             for j in sorted((work / sub).glob("policy-*.json")):
-                put(j, f"{j.stem}{'' if 'stock_forwards' in j.stem else tag}.json", json_commit=True)
+                put(j, f"{j.stem}{json_tag}.json", json_commit=True)
             for t in sorted((work / sub).glob("trace-*.json.gz")):  # Chrome traces of profiled calls
                 put(t, f"{t.name[:-len('.json.gz')]}-{slug}-{date}{tag}.json.gz")
             for log in sorted((work / sub).glob("policy-*.log")):
