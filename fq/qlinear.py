@@ -69,13 +69,42 @@ class _ModeFlagOnly:
         return self
 
 
+def _plan_field(name: str, doc: str, allowed: tuple | None = None) -> property:
+    """A field the kernel path's launch plans (and a prologue's cached codes) are made from.
+    Compiled code reads the plan, not the field, so setting the field drops what was derived from
+    it (the owner's ``_fields_changed``); the next eager call makes the plan again. ``allowed``:
+    the values it may take (anything else raises, naming the module)."""
+    slot = "_" + name
+
+    def get(self):
+        return getattr(self, slot)
+
+    def set(self, value):
+        if allowed is not None and value not in allowed:
+            who = getattr(self, "name", None) or getattr(self, "site", None) or type(self).__name__
+            raise SiteError(f"'{who}': {name} must be one of {allowed}, got {value!r}")
+        setattr(self, slot, value)
+        self._fields_changed()
+    return property(get, set, doc=doc)
+
+
 class SitePrologue(_ModeFlagOnly, nn.Module):
+    backend = _plan_field("backend", "'auto', 'reference' or 'kernel' (:data:`BACKENDS`).", BACKENDS)
+    bits = _plan_field("bits", "activation code width (4 or 8).")
+    clip_ratio = _plan_field("clip_ratio", "r of eq. (quant): the activation clipping ratio.")
+    transform = _plan_field("transform", "the site transform T = D_o R D_i.")
+    granularity = _plan_field("granularity", "'token' (dynamic per-token delta) or 'tensor' (static).")
+    static_delta = _plan_field("static_delta", "delta of the 'tensor' granularity, else None.")
+
     def __init__(self, site: str, transform: Transform, bits: int, clip_ratio: float = 1.0,
                  granularity: str = "token", static_delta: float | None = None, backend: str = "auto"):
         super().__init__()
         qmax(bits, site)
         if backend not in BACKENDS:
             raise SiteError(f"site '{site}': backend must be one of {BACKENDS}, got {backend!r}")
+        self._consumers: list[QuantLinear] = []  # their launch plans read this prologue's fields
+        self._cache: tuple | None = None
+        self._decided: dict = {}
         self.site = site
         self.transform = transform
         self.bits = bits
@@ -83,12 +112,18 @@ class SitePrologue(_ModeFlagOnly, nn.Module):
         self.granularity = granularity
         self.static_delta = static_delta
         self.backend = backend
-        self._cache: tuple | None = None
-        self._decided: dict = {}
         _install_compile_pass()  # compiled graphs: one prologue for all consumers (fq/compile_passes.py)
         for name in ("d_in", "d_out"):
             v = getattr(transform, name)
             self.register_buffer(name, None if v is None else v.detach().to(torch.float32).clone())
+
+    def _fields_changed(self) -> None:
+        """A field changed: the cached codes, the kernel-or-reference decisions and the
+        consumers' launch plans were made from the old value."""
+        self.clear_cache()
+        self._decided = {}
+        for c in self._consumers:
+            c._launch_plan = None
 
     def kernel_supported(self) -> bool:
         rot = self.transform.rotation
@@ -221,6 +256,7 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         self.bits = bits
         self._register_weights(codes, scales, bias, bits)
         self.prologue = prologue
+        prologue._consumers.append(self)
         self._unpacked: torch.Tensor | None = None
         self._op_checked = False
         self._launch_plan: tuple | None = None
@@ -409,18 +445,20 @@ class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
     :class:`SiteWeightOnly`. It is not part of the checkpoint (the loader passes the site name
     its layout already records)."""
 
+    backend = _plan_field("backend", "'auto', 'reference' or 'kernel' (:data:`BACKENDS`).", BACKENDS)
+
     def __init__(self, name: str, codes: torch.Tensor, scales: torch.Tensor, bias: torch.Tensor | None,
                  bits: int = 4, backend: str = "auto", compute_dtype: torch.dtype = torch.float32,
                  site: str | None = None):
         super().__init__()
         qmax(bits, name)
+        self._launch_plan: tuple | None = None
         self.register_buffer("weight", torch.empty(0, dtype=compute_dtype), persistent=False)
         self.name = name
         self.site = site
         self.bits = bits
         self.backend = backend
         self._op_checked = False
-        self._launch_plan: tuple | None = None
         self._register_weights(codes, scales, bias, bits)
         self.stacked: SiteWeightOnly | None = None
 
@@ -431,6 +469,9 @@ class WeightOnlyLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         return stack if stack is not None and self.columns is not None else None
 
     _stack = stacked_gemv
+
+    def _fields_changed(self) -> None:
+        self._launch_plan = None
 
     def _use_kernel(self, x: torch.Tensor) -> bool:
         use = self.backend != "reference" and (x.is_cuda or self.backend == "kernel") and self.bits == 4

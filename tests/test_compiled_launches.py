@@ -163,6 +163,43 @@ def test_compiled_consumers_take_their_launch_plan(rng, stand_in_kernels, monkey
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
 
 
+def test_a_changed_field_drops_what_was_made_from_it(rng, stand_in_kernels):
+    """Compiled code reads a consumer's launch plan, not its prologue's fields: setting a field by
+    hand (not through set_backend) must drop the plans made from it, or a compiled call would go on
+    launching the old path. The prologue's cached codes go too; a bad backend raises by name."""
+    from fq.errors import SiteError
+    layer = _kernel_layer(rng, 0)
+    x = torch.randn(2, 5, 128, generator=rng)
+    _layer_forward(layer, x)
+    torch._dynamo.reset()
+    f = torch.compile(_layer_forward, backend=_merging_backend())
+    f(layer, x)
+    stand_in_kernels.clear()
+    f(layer, x)
+    assert stand_in_kernels["prologue"] == 2 and sum(_gemm_launches(stand_in_kernels).values()) == 3
+    layer["gate"].prologue.backend = "reference"
+    layer["mod0"].backend = "reference"
+    assert layer["gate"]._launch_plan is None and layer["up"]._launch_plan is None and layer["mod0"]._launch_plan is None
+    assert layer["down"]._launch_plan is not None and layer["mod1"]._launch_plan is not None
+    want = _layer_forward(layer, x)  # eager, the new paths
+    stand_in_kernels.clear()
+    got = f(layer, x)
+    assert stand_in_kernels["prologue"] == 1, "the gate/up site's prologue still ran the kernel"
+    assert sum(_gemm_launches(stand_in_kernels).values()) == 2  # down and mod1's rows of the stacked GEMV
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-6)
+
+    pro = layer["down"].prologue
+    codes, _ = pro(x[..., :48])
+    pro.clip_ratio = 0.25
+    clipped, _ = pro(x[..., :48])
+    assert not torch.equal(codes, clipped), "the codes of the old clipping ratio came back from the cache"
+    with pytest.raises(SiteError, match="L0.down.*backend"):
+        pro.backend = "kernal"
+    with pytest.raises(SiteError, match="layers.0.mod1.*backend"):
+        layer["mod1"].backend = "cuda"
+
+
 def _non_static_inputs(policy, arm) -> list[int]:
     """Per compiled forward graph of the arm's targets (tiny policy, stand-in kernels), how many
     of its inputs are not static: with CUDA graphs each of these is copied into the recorded
