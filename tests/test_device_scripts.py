@@ -1,5 +1,6 @@
-"""tools/device/policy_bench.sh, run here with a stand-in ``python3`` on PATH: the dispatch-table
-handling before the policies run (no GPU needed; the scripts are bash)."""
+"""tools/device/policy_bench.sh and kernels/tools/device_session.sh, run here with a stand-in
+``python3`` on PATH: the dispatch-table handling before the policies run, and the smoke run that
+keeps a faulting kernel kind out of the tests and the sweep (no GPU needed; the scripts are bash)."""
 import os
 import stat
 import subprocess
@@ -71,3 +72,36 @@ def test_a_build_that_does_not_load_is_rebuilt_then_the_table_checked(sandbox, t
     (sandbox[2] / "bench-tables").unlink()
     stdout, tables, built = _run(sandbox)  # built now; no table named: the shipped ones, accepted
     assert tables == ["unset"] and "refused" not in stdout and "build rc" not in stdout
+
+
+# kernels/tools/device_session.sh's smoke run: the stand-in's kernels of the kinds in FAULT fail
+# their smoke process; pytest records the kinds it was told to skip.
+SESSION_STAND_IN = r'''#!/usr/bin/env bash
+if [[ "$1" == "-c" ]]; then echo "carried build: stand-in"; exit 0; fi
+if [[ "$1" == tests/gpu/sanitize_kernels.py ]]; then
+  for k in ${3//,/ }; do [[ ",${FAULT:-}," == *",$k,"* ]] && { echo "CUDA error: an illegal memory access"; exit 1; }; done
+  echo "sanitize_kernels: ok"; exit 0
+fi
+if [[ "$1" == "-m" && "$2" == "pytest" ]]; then echo "skip=${FQ_GPU_SKIP_KINDS}" > "$OUT/pytest-ran"; fi
+exit 0
+'''
+
+
+@pytest.mark.parametrize("mode", ["smoke", "test"])
+def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
+    tree, bindir, out = tmp_path / "tree", tmp_path / "bin", tmp_path / "out"
+    (tree / "kernels" / "tools").mkdir(parents=True)
+    (tree / "kernels" / "build").mkdir()
+    (tree / "kernels" / "build" / "libfq_kernels.so").write_text("")
+    script = tree / "kernels" / "tools" / "device_session.sh"
+    script.write_text((ROOT / "kernels" / "tools" / "device_session.sh").read_text())
+    bindir.mkdir()
+    (bindir / "python3").write_text(SESSION_STAND_IN)
+    (bindir / "python3").chmod(0o755)
+    e = dict(os.environ, PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", OUT=str(out), FAULT="9")
+    r = subprocess.run(["bash", str(script), mode], cwd=tree, env=e, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "smoke kind 9: FAILED" in r.stdout and "smoke kind 8: ok" in r.stdout
+    assert (out / "skip_kinds").read_text().strip() == "9"
+    ran = out / "pytest-ran"
+    assert (ran.read_text().strip() == "skip=9") if mode == "test" else not ran.exists()

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # What one lease of the GPU machine runs (docs/kernels.md, "Measuring"). Usage:
 #   kernels/tools/device_session.sh test     # build for the GPU present, smoke run, GPU tests
+#   kernels/tools/device_session.sh smoke    # the same without the GPU tests (which kinds run cleanly)
 #   kernels/tools/device_session.sh bench    # the benchmark (+ config sweep, PDL on/off)
 #   kernels/tools/device_session.sh profile  # Nsight Compute on a few representative launches
 #   kernels/tools/device_session.sh all      # test, then bench, then profile
@@ -12,7 +13,7 @@ mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 PYTHON="${PYTHON:-python3}"
 mode="${1:-all}"
 shift || true
-if [[ "$mode" == test || "$mode" == all ]]; then
+if [[ "$mode" == test || "$mode" == all || "$mode" == smoke ]]; then
   nvidia-smi --query-gpu=name,compute_cap,driver_version,clocks.sm,clocks.mem --format=csv 2>&1 | tee "$OUT/gpu.txt"
   # A build carried from another machine with the same torch is used if it loads; else build.
   if "$PYTHON" -c "from fq import kernels; kernels.load(); print('carried build:', kernels.build_info())" 2>&1 \
@@ -37,7 +38,7 @@ if [[ "$mode" == test || "$mode" == all ]]; then
     fi
   done
   echo "$skip" > "$OUT/skip_kinds"
-  FQ_GPU_SKIP_KINDS="$skip" timeout "${TEST_TIMEOUT:-420}" "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu/test_kernels.py "$@" \
+  [[ "$mode" == smoke ]] || FQ_GPU_SKIP_KINDS="$skip" timeout "${TEST_TIMEOUT:-420}" "$PYTHON" -m pytest -q -p no:cacheprovider -rfEs --timeout 240 tests/gpu/test_kernels.py "$@" \
     2>&1 | tail -40 | tee "$OUT/tests.log"
 fi
 if [[ "$mode" == bench || "$mode" == all ]]; then

@@ -2,7 +2,8 @@
 # One lease of the GPU machine, most needed first. From the repository root, with .whl
 # (tools/device/fetch_wheels.sh) and a build (kernels/build.sh --arch sm_90) carried:
 #   FQ_COMMIT=<hash> tools/device/lease.sh [SECONDS]       (default 560)
-# 1. the smoke run and the GPU tests (kernels/tools/device_session.sh test);
+# 1. the smoke run and the GPU tests (kernels/tools/device_session.sh test; PARTS with "smoke"
+#    instead of "tests": the smoke run alone, so a kind that faults stays out of the sweep);
 # 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 50 and 41 first, then
 #    the W4A16 modulation GEMVs (tools/device/tune_dispatch.sh -> tuning.json);
 # 3. with the time left, the policies' compiled BF16 and FQ W4A4 arms, run with that table
@@ -39,6 +40,9 @@ parts=" ${PARTS:-tests sweep policy guards layout} "
 if [[ "$parts" == *" tests "* ]]; then
   OUT="$WORK" TEST_TIMEOUT=100 timeout 150 kernels/tools/device_session.sh test
   echo "tests done at $(( $(date +%s) - t0 ))s"
+elif [[ "$parts" == *" smoke "* ]]; then  # the smoke run alone: a faulting kind stays out of the sweep
+  OUT="$WORK" timeout 120 kernels/tools/device_session.sh smoke
+  echo "smoke done at $(( $(date +%s) - t0 ))s"
 fi
 table="$WORK/tuning.json"
 [[ -n "${TABLE:-}" && -s "$TABLE" ]] && cp "$TABLE" "$table"
