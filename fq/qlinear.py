@@ -100,8 +100,6 @@ class SitePrologue(_ModeFlagOnly, nn.Module):
                  granularity: str = "token", static_delta: float | None = None, backend: str = "auto"):
         super().__init__()
         qmax(bits, site)
-        if backend not in BACKENDS:
-            raise SiteError(f"site '{site}': backend must be one of {BACKENDS}, got {backend!r}")
         self._consumers: list[QuantLinear] = []  # their launch plans read this prologue's fields
         self._cache: tuple | None = None
         self._decided: dict = {}
@@ -660,16 +658,12 @@ def set_backend(model: nn.Module, backend: str) -> int:
         raise SiteError(f"backend must be one of {BACKENDS}, got {backend!r}")
     n = 0
     for m in model.modules():
-        if isinstance(m, (QuantLinear, WeightOnlyLinear)):
-            m._launch_plan = None  # made again at the next eager call, for the new backend
         if isinstance(m, (QuantLinear, SiteGemm)):
             m._unpacked = None
         if isinstance(m, SiteWeightOnly):
             m._cache = None
         if isinstance(m, (SitePrologue, WeightOnlyLinear)):
-            m.backend = backend
-            if isinstance(m, SitePrologue):
-                m.clear_cache()
+            m.backend = backend  # drops the launch plans and cached codes made for the old one
             n += 1
     return n
 
