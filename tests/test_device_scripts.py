@@ -105,3 +105,53 @@ def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
     assert (out / "skip_kinds").read_text().strip() == "9"
     ran = out / "pytest-ran"
     assert (ran.read_text().strip() == "skip=9") if mode == "test" else not ran.exists()
+
+
+# tools/device/lease.sh's time split, with stand-ins for the sweep and the policy scripts that
+# record what they were given (they return at once, so the lease's clock barely moves).
+LEASE_STAND_INS = {
+    "tune_dispatch.sh": 'echo "$PART_S $MS" >> "$OUT/sweeps"\n',
+    "policy_bench.sh": 'mkdir -p "$OUT"; echo "$BUDGET_S $*" > "$OUT/policy-ran"\n',
+}
+
+
+def _lease(tmp_path, budget, **env):
+    tree, bindir, work = tmp_path / "tree", tmp_path / "bin", tmp_path / "work"
+    (tree / "tools" / "device").mkdir(parents=True)
+    (tree / ".whl").mkdir()
+    for name in ("lease.sh", "tuning.sh"):
+        (tree / "tools" / "device" / name).write_text((ROOT / "tools" / "device" / name).read_text())
+    for name, body in LEASE_STAND_INS.items():
+        (tree / "tools" / "device" / name).write_text("#!/usr/bin/env bash\n" + body)
+        (tree / "tools" / "device" / name).chmod(0o755)
+    bindir.mkdir()
+    (bindir / "python3").write_text("#!/usr/bin/env bash\nexit 0\n")
+    (bindir / "python3").chmod(0o755)
+    e = {k: v for k, v in os.environ.items() if k not in ("POLICY_RESERVE_S", "SWEEP_MS", "FQ_KERNEL_TUNING")}
+    e.update(PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", OUT=str(tmp_path / "out"), WORK=str(work), **env)
+    r = subprocess.run(["bash", "tools/device/lease.sh", str(budget)], cwd=tree, env=e, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "out" / "lease.tgz").exists()  # packed at exit whatever ran
+    sweeps = (work / "sweeps").read_text().splitlines() if (work / "sweeps").exists() else []
+    ran = work / "policy" / "policy-ran"
+    return r.stdout, sweeps, ran.read_text().split() if ran.exists() else None
+
+
+def test_a_short_lease_keeps_the_policies_their_time(tmp_path):
+    # pi0.5 keeps 200 s of 300: one token count swept in 100 / 3 s, then the W4A16 GEMVs
+    stdout, sweeps, policy = _lease(tmp_path / "a", 300, PARTS="sweep policy", POLICIES="pi05")
+    assert sweeps == ["33 50", "40 w4a16"]
+    assert policy[1:] == ["pi05"] and 285 <= int(policy[0]) <= 290
+    # GR00T N1.7 keeps 380 s, more than the lease: no sweep, and the policy gets the whole lease
+    stdout, sweeps, policy = _lease(tmp_path / "b", 300, PARTS="sweep policy", POLICIES="groot_n17")
+    assert sweeps == [] and "sweep skipped" in stdout and "380s kept for the policies" in stdout
+    assert policy[1:] == ["groot_n17"] and 285 <= int(policy[0]) <= 290
+
+
+def test_a_lease_without_the_policies_sweeps_with_all_of_it(tmp_path):
+    stdout, sweeps, policy = _lease(tmp_path, 600, PARTS="sweep")
+    assert sweeps == ["80 50 41", "40 w4a16"] and policy is None
+    # the reserve can be named: 600 - 420 leaves 180 s, 30 s a part for both token counts
+    stdout, sweeps, policy = _lease(tmp_path / "r", 600, PARTS="sweep policy", POLICIES="pi05", POLICY_RESERVE_S="420")
+    assert sweeps[0] == "30 50 41" and policy is not None
