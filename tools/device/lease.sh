@@ -40,6 +40,7 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
   >"$WORK/pip.log" 2>&1 || { echo "wheel install failed (see pip.log)"; exit 1; }
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 parts=" ${PARTS:-tests sweep policy guards layout} "
+policies="${POLICIES:-groot_n17 pi05}"
 if [[ "$parts" == *" tests "* ]]; then
   OUT="$WORK" TEST_TIMEOUT=100 timeout 150 kernels/tools/device_session.sh test
   echo "tests done at $(( $(date +%s) - t0 ))s"
@@ -54,7 +55,7 @@ table="$WORK/tuning.json"
 # GR00T N1.7 about 380 s (its compiled first calls took 112 s and 142 s).
 policy_need() {
   local p s=0
-  for p in ${POLICIES:-groot_n17 pi05}; do case "$p" in groot_n17) s=$(( s + 380 ));; *) s=$(( s + 200 ));; esac; done
+  for p in $policies; do case "$p" in groot_n17) s=$(( s + 380 ));; *) s=$(( s + 200 ));; esac; done
   echo "$s"
 }
 reserve=0
@@ -87,7 +88,7 @@ if [[ "$parts" == *" bench "* && $(left) -ge 60 ]]; then
 fi
 if [[ "$parts" == *" policy "* && $(left) -ge 120 ]]; then
   OUT="$WORK/policy" ARMS="${ARMS:-compiled_bf16,fq_w4a4}" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
-    tools/device/policy_bench.sh ${POLICIES:-groot_n17 pi05}
+    tools/device/policy_bench.sh $policies
 fi
 # 5. (PARTS with "guards", default) pi0.5's two arms again with Dynamo's tensor guards only: how much
 #    of the fq arm's time between and inside the compiled targets is the per-call re-check of the
