@@ -8,6 +8,8 @@ apart by :data:`SOURCE_ORDER` ("paper" filled, "here" outlined).
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -16,7 +18,7 @@ import altair as alt
 import numpy as np
 import pandas as pd
 
-__all__ = ["METHOD_COLORS", "METHOD_ORDER", "SOURCE_ORDER", "save", "figures_dir", "method_scale", "heatmap",
+__all__ = ["METHOD_COLORS", "METHOD_ORDER", "SOURCE_ORDER", "save", "spec_digest", "figures_dir", "method_scale", "heatmap",
            "hex_table", "row_panel", "stack_panels", "grouped_bars", "paper_vs_here", "scatter_labeled", "lines",
            "to_svg", "to_png"]
 
@@ -78,15 +80,36 @@ def to_png(chart, scale: float = 1.5) -> bytes:
     return vlc.vegalite_to_png(_spec(chart), scale=scale)
 
 
+_DIGEST_TAG = "fq.figures spec sha256"
+
+
+def spec_digest(spec: dict) -> str:
+    """SHA-256 of a Vega-Lite spec (keys sorted, data included) and the vl-convert version that
+    renders it: equal digests render to the same figure."""
+    import vl_convert as vlc
+    text = json.dumps(spec, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(f"{vlc.__version__}\n{text}".encode()).hexdigest()
+
+
 def save(chart, name: str, directory: Path | None = None, *, png: bool = False, scale: float = 1.5) -> dict[str, Path]:
-    """Write ``<name>.svg`` and ``<name>.pdf`` (and ``<name>.png`` when asked) into ``figures/``."""
+    """Write ``<name>.svg`` and ``<name>.pdf`` (and ``<name>.png`` when asked) into ``figures/``.
+
+    vl-convert's PDF is not byte-stable (the order of its font resources changes from one process
+    to the next), so the SVG ends with a comment naming the rendered spec (:func:`spec_digest`) and
+    the PDF is rewritten only where that digest changes or the PDF is missing: regenerating the
+    figures from unchanged data leaves a checkout clean.
+    """
     import vl_convert as vlc
     d = Path(directory) if directory is not None else figures_dir()
     d.mkdir(parents=True, exist_ok=True)
     spec = _spec(chart)
     out = {"svg": d / f"{name}.svg", "pdf": d / f"{name}.pdf"}
-    out["svg"].write_text(vlc.vegalite_to_svg(spec))
-    out["pdf"].write_bytes(vlc.vegalite_to_pdf(spec))
+    stamp = f"<!-- {_DIGEST_TAG} {spec_digest(spec)} -->"
+    same = (out["pdf"].is_file() and out["svg"].is_file()
+            and out["svg"].read_text().rstrip().endswith(stamp))
+    if not same:
+        out["svg"].write_text(vlc.vegalite_to_svg(spec).rstrip() + "\n" + stamp + "\n")
+        out["pdf"].write_bytes(vlc.vegalite_to_pdf(spec))
     if png:
         out["png"] = d / f"{name}.png"
         out["png"].write_bytes(vlc.vegalite_to_png(spec, scale=scale))

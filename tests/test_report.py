@@ -177,6 +177,32 @@ def test_figures_save_svg_and_pdf(run_dir):
     assert paths["svg"].parent == Path(report.run_dir()).parent / "fig"
 
 
+def test_figures_keep_a_pdf_whose_spec_is_unchanged(tmp_path):
+    df = pd.DataFrame({"task": ["a", "b"], "method": ["FQ W4A4", "BF16"], "SR": [50.0, 70.0]})
+    first = figures.save(figures.grouped_bars(df, x="task", y="SR", color="method"), "k", tmp_path)
+    svg = first["svg"].read_text()
+    assert svg.lstrip().startswith("<svg") and "</svg>" in svg
+    marker = b"%PDF- kept, not rewritten"
+    first["pdf"].write_bytes(marker)  # stands for the bytes of an earlier process's render
+    again = figures.save(figures.grouped_bars(df, x="task", y="SR", color="method"), "k", tmp_path)
+    assert again["pdf"].read_bytes() == marker and again["svg"].read_text() == svg
+    df.loc[0, "SR"] = 20.0  # new data: both files are rewritten
+    changed = figures.save(figures.grouped_bars(df, x="task", y="SR", color="method"), "k", tmp_path)
+    assert changed["pdf"].read_bytes()[:4] == b"%PDF" and changed["pdf"].read_bytes() != marker
+    assert changed["svg"].read_text() != svg
+    changed["pdf"].unlink()  # a missing PDF is written even where the spec is unchanged
+    figures.save(figures.grouped_bars(df, x="task", y="SR", color="method"), "k", tmp_path)
+    assert changed["pdf"].read_bytes()[:4] == b"%PDF"
+
+
+def test_spec_digest_sees_data_and_ignores_key_order():
+    spec = {"mark": "bar", "data": {"values": [{"x": 1, "y": 2.0}]}}
+    same = {"data": {"values": [{"y": 2.0, "x": 1}]}, "mark": "bar"}
+    assert figures.spec_digest(spec) == figures.spec_digest(same)
+    other = {"mark": "bar", "data": {"values": [{"x": 1, "y": 2.5}]}}
+    assert figures.spec_digest(other) != figures.spec_digest(spec)
+
+
 def test_stacked_bars_print_each_total_and_keep_the_part_order():
     df = pd.DataFrame({"run": ["r"] * 4, "arm": ["eager", "eager", "W4A4", "W4A4"],
                        "component": ["prefix", "steps", "prefix", "steps"], "ms": [1.3, 2.5, 0.5, 0.75]})
