@@ -18,9 +18,9 @@ import altair as alt
 import numpy as np
 import pandas as pd
 
-__all__ = ["METHOD_COLORS", "METHOD_ORDER", "SOURCE_ORDER", "save", "spec_digest", "figures_dir", "method_scale", "heatmap",
-           "hex_table", "row_panel", "stack_panels", "grouped_bars", "paper_vs_here", "scatter_labeled", "lines",
-           "to_svg", "to_png"]
+__all__ = ["METHOD_COLORS", "METHOD_ORDER", "SOURCE_ORDER", "save", "spec_digest", "figures_dir", "method_scale",
+           "heatmap", "hex_table", "row_panel", "stack_panels", "grouped_bars", "paper_vs_here", "scatter_labeled",
+           "lines", "to_svg", "to_png"]
 
 METHOD_COLORS: dict[str, str] = {
     "BF16 PyTorch": "#6b6b6b",
