@@ -8,8 +8,6 @@ apart by :data:`SOURCE_ORDER` ("paper" filled, "here" outlined).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 from pathlib import Path
 from typing import Iterable, Mapping, Sequence
@@ -80,15 +78,15 @@ def to_png(chart, scale: float = 1.5) -> bytes:
     return vlc.vegalite_to_png(_spec(chart), scale=scale)
 
 
-_DIGEST_TAG = "fq.figures spec sha256"
+_DIGEST_TAG = "fq.figures spec"
 
 
 def spec_digest(spec: dict) -> str:
-    """SHA-256 of a Vega-Lite spec (keys sorted, data included) and the vl-convert version that
-    renders it: equal digests render to the same figure."""
+    """SHA-256 of a Vega-Lite spec (data included) and the vl-convert version that renders it, in
+    the canonical JSON of :func:`fq.manifests.manifest_hash`: equal digests render the same figure."""
     import vl_convert as vlc
-    text = json.dumps(spec, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(f"{vlc.__version__}\n{text}".encode()).hexdigest()
+    from fq.manifests import manifest_hash
+    return manifest_hash({"vl-convert": vlc.__version__, "spec": spec})
 
 
 def save(chart, name: str, directory: Path | None = None, *, png: bool = False, scale: float = 1.5) -> dict[str, Path]:
