@@ -51,8 +51,7 @@ print(f"{len(mine)} claims; tasks: {tasks}; arms: {arms}")
 
 # %%
 rec = report.record_recomputed([c.id for c in mine if c.recomputable])
-pd.DataFrame([{"claim": r["claim_id"], "printed": r["printed"], "recomputed": r["value"], "status": r["status"]}
-              for r in rec])
+report.claim_rows([r["claim_id"] for r in rec])[["id", "printed", "value", "status"]]
 
 # %%
 table = pd.DataFrame({arm: [claims[ids[j]].value for r, ids in grid if r != "Mean"] for j, arm in enumerate(arms)},

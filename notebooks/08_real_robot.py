@@ -49,8 +49,7 @@ print(f"{len(mine)} claims, {sum(1 for c in mine if c.recomputable)} recomputabl
 
 # %%
 rec = report.record_recomputed([c.id for c in mine if c.recomputable])
-pd.DataFrame([{"claim": r["claim_id"], "printed": r["printed"], "recomputed": r["value"], "status": r["status"]}
-              for r in rec])
+report.claim_rows([r["claim_id"] for r in rec])[["id", "printed", "value", "status"]]
 
 # %%
 g_so, t_so = latex.source_grid("tab:robot")
