@@ -206,7 +206,8 @@ def test_compiled_targets_match_eager_dynamo(policy):
 
 @pytest.mark.slow
 def test_compiled_targets_match_eager_inductor_pi05():
-    """Inductor on CPU (about 30 s for the tiny pi0.5): same actions within float32 tolerance."""
+    """Inductor on CPU (the tiny pi0.5; on a 2-core CPU about 45 s with a warm Inductor cache, about
+    2 min with an empty one): same actions within float32 tolerance."""
     adapter, stats, breaks = _compile_check("pi05", "inductor")
     assert stats["unique_graphs"] == len(adapter.compile_targets)
     assert not breaks
