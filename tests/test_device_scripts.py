@@ -2,6 +2,7 @@
 ``python3`` on PATH: the dispatch-table handling before the policies run, and the smoke run that
 keeps a faulting kernel kind out of the tests and the sweep (no GPU needed; the scripts are bash)."""
 import os
+import shutil
 import stat
 import subprocess
 from pathlib import Path
@@ -108,7 +109,9 @@ def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
 
 
 # tools/device/lease.sh's time split, with stand-ins for the sweep and the policy scripts that
-# record what they were given (they return at once, so the lease's clock barely moves).
+# record what they were given, and a stopped clock: `date +%s` always answers the same second, so
+# the split does not depend on how loaded the machine is (a second ticking over between the lease's
+# start and its sweep once turned "80 50 41" into "79 50 41" on a busy CI machine).
 LEASE_STAND_INS = {
     "tune_dispatch.sh": 'echo "$PART_S $MS" >> "$OUT/sweeps"\n',
     "policy_bench.sh": 'mkdir -p "$OUT"; echo "$BUDGET_S $*" > "$OUT/policy-ran"\n',
@@ -126,7 +129,10 @@ def _lease(tmp_path, budget, **env):
         (tree / "tools" / "device" / name).chmod(0o755)
     bindir.mkdir()
     (bindir / "python3").write_text("#!/usr/bin/env bash\nexit 0\n")
-    (bindir / "python3").chmod(0o755)
+    (bindir / "date").write_text('#!/usr/bin/env bash\n[[ "$*" == "+%s" ]] && { echo 1800000000; exit 0; }\n'
+                                 f'exec {shutil.which("date")} "$@"\n')
+    for name in ("python3", "date"):
+        (bindir / name).chmod(0o755)
     e = {k: v for k, v in os.environ.items() if k not in ("POLICY_RESERVE_S", "SWEEP_MS", "FQ_KERNEL_TUNING")}
     e.update(PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", OUT=str(tmp_path / "out"), WORK=str(work), **env)
     r = subprocess.run(["bash", "tools/device/lease.sh", str(budget)], cwd=tree, env=e, capture_output=True,
