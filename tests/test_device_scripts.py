@@ -111,8 +111,8 @@ def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
 # tools/device/lease.sh's time split, with stand-ins for the sweep and the policy scripts that
 # record what they were given, and a stopped clock: `date +%s` always answers the same second, so
 # the split does not depend on how loaded the machine is (a second ticking over between the lease's
-# start and its sweep turns "80 50 41" into "79 50 41"; one of these tests failed once on a busy
-# 2-core machine).
+# start and its sweep left 179 s instead of 180 s on a busy 2-core machine, and the sweep kept one
+# token count, "59 50", instead of two, "30 50 41").
 LEASE_STAND_INS = {
     "tune_dispatch.sh": 'echo "$PART_S $MS" >> "$OUT/sweeps"\n',
     "policy_bench.sh": 'mkdir -p "$OUT"; echo "$BUDGET_S $*" > "$OUT/policy-ran"\n',
