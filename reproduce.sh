@@ -6,6 +6,7 @@
 #   ./reproduce.sh full            # + closed-loop campaigns (LIBERO, SimplerEnv, robosuite)
 #   ./reproduce.sh --only 03       # one notebook (number, name or part of it); repeatable
 #   options: --run-dir DIR (default build/reproduce), --no-pdf, --timeout SECONDS (per cell),
+#            --jobs N (notebooks run at once; default one per CPU, at most 4),
 #            --python PY (use this interpreter and its packages instead of creating .venv from
 #            environment.lock, e.g. on a GPU machine whose image already has them)
 #
@@ -23,6 +24,7 @@ only=()
 run_dir="$ROOT/build/reproduce"
 pdf=1
 timeout=900
+jobs=""
 python_arg=""
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -32,8 +34,9 @@ while [[ $# -gt 0 ]]; do
     --run-dir) run_dir="$(mkdir -p "$2" && cd "$2" && pwd)"; shift 2 ;;
     --no-pdf) pdf=0; shift ;;
     --timeout) timeout="$2"; shift 2 ;;
+    --jobs) jobs="$2"; shift 2 ;;
     --python) python_arg="$2"; shift 2 ;;
-    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,17p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "reproduce.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -117,8 +120,9 @@ if [[ "$tier" == full ]]; then
   fi
 fi
 
-# The notebooks, in order, one progress line each.
+# The notebooks, side by side (each after those its header names), a line as each starts and ends.
 args=(--tier "$tier" --run-dir "$run_dir" --timeout "$timeout")
+if [[ -n "$jobs" ]]; then args+=(--jobs "$jobs"); fi
 for o in "${only[@]+"${only[@]}"}"; do args+=(--only "$o"); done
 nb_rc=0
 "$py" -m fq.notebook_runner "${args[@]}" || nb_rc=$?

@@ -7,7 +7,13 @@ needed), shows one progress line per notebook, and saves the executed ``.ipynb``
 ``<run dir>/notebooks/``. A failing notebook is saved as far as it ran, reported, and the
 remaining notebooks still run; the exit status is non-zero if any failed.
 
-    python -m fq.notebook_runner --tier smoke            # every notebook, in order
+Notebooks run side by side (``--jobs``, default up to 4 by the CPU count; each kernel is
+single-threaded). They are independent except where a notebook's header says
+``fq: after: [NN_name]`` (04 reuses 03's builds): it then starts once those have finished.
+Each claim has one writer (:func:`fq.report.notebook_for`), so the records do not depend on
+the order in which notebooks finish.
+
+    python -m fq.notebook_runner --tier smoke            # every notebook
     python -m fq.notebook_runner --only 03 --only 04     # some of them
     python -m fq.notebook_runner --list
 """
@@ -22,7 +28,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["TIERS", "notebook_dir", "discover", "select", "load_notebook", "execute", "run_all", "main"]
+__all__ = ["TIERS", "notebook_dir", "discover", "select", "runs_after", "load_notebook", "execute", "run_all",
+           "default_jobs", "main"]
 
 TIERS = ("smoke", "gpu", "full")
 KERNEL_NAME = "fq-kit-python"
@@ -60,6 +67,31 @@ def _matches(p: Path, key: str) -> bool:
     return p.stem == key or key in p.stem
 
 
+def runs_after(path: Path, known: Sequence[str] | None = None) -> tuple[str, ...]:
+    """The notebooks that must finish before ``path`` starts: its header's ``fq: after:`` list.
+
+    ``known`` (default: the notebooks beside it) are the names a dependency may take."""
+    import jupytext
+    after = jupytext.read(str(path)).metadata.get("fq", {}).get("after", [])
+    if isinstance(after, str) or not all(isinstance(a, str) for a in after):
+        raise ValueError(f"{path}: header field fq.after must be a list of notebook names, got {after!r}")
+    names = set(known) if known is not None else {p.stem for p in discover(path.parent)}
+    unknown = [a for a in after if a not in names]
+    if unknown:
+        raise ValueError(f"{path}: header field fq.after names {unknown}, not a notebook here "
+                         f"(have: {', '.join(sorted(names))})")
+    later = [a for a in after if a >= path.stem]
+    if later:   # so that the numbered order alone is a valid order, and no cycle can form
+        raise ValueError(f"{path}: header field fq.after names {later}; a notebook may only wait for "
+                         f"notebooks numbered before it")
+    return tuple(after)
+
+
+def default_jobs() -> int:
+    """Notebooks to run at once: one per CPU, at most 4 (each kernel runs one torch thread)."""
+    return max(1, min(4, os.cpu_count() or 1))
+
+
 def _literal(v) -> str:
     return repr(v)
 
@@ -91,9 +123,11 @@ def _kernel_manager(run_dir: Path):
     kd = run_dir / "kernels"
     spec_dir = kd / KERNEL_NAME
     spec_dir.mkdir(parents=True, exist_ok=True)
-    (spec_dir / "kernel.json").write_text(json.dumps({
+    tmp = spec_dir / f"kernel.json.{os.getpid()}.tmp"   # notebooks running side by side share the spec
+    tmp.write_text(json.dumps({
         "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
         "display_name": "Python (fq kit)", "language": "python"}, indent=1))
+    tmp.replace(spec_dir / "kernel.json")
     ksm = KernelSpecManager(kernel_dirs=[str(kd)], ensure_native_kernel=False)
     return KernelManager(kernel_name=KERNEL_NAME, kernel_spec_manager=ksm)
 
@@ -184,18 +218,37 @@ def _update_status(rd: Path, results: list[NotebookResult], tier: str) -> Path:
     return p
 
 
+def _execute_safely(path: Path, **kw) -> NotebookResult:
+    """:func:`execute`, with anything it raises outside the cells turned into a failed result."""
+    t0 = time.time()
+    try:
+        return execute(path, **kw)
+    except Exception as e:
+        return NotebookResult(path.stem, False, time.time() - t0, "", f"{type(e).__name__}: {e}",
+                              kw.get("tier", "smoke"))
+
+
 def run_all(tier: str = "smoke", only: Sequence[str] | None = None, run_dir: Path | None = None,
-            timeout: int = 900, params: dict | None = None, fresh: bool | None = None) -> list[NotebookResult]:
-    """Execute the selected notebooks in order with one progress line each.
+            timeout: int = 900, params: dict | None = None, fresh: bool | None = None,
+            jobs: int | None = None, directory: Path | None = None) -> list[NotebookResult]:
+    """Execute the selected notebooks, ``jobs`` at a time (default :func:`default_jobs`), each
+    after the notebooks its header names (:func:`runs_after`); one line as each starts and ends.
 
     ``fresh`` (default: when every notebook runs) first clears earlier claim records and
-    statuses from the run dir, so the report reflects this invocation only.
+    statuses from the run dir, so the report reflects this invocation only. ``directory``
+    holds the notebooks (default :func:`notebook_dir`). Returns the results in notebook order.
     """
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    import multiprocessing
     from fq.report import run_dir as default_run_dir
     if tier not in TIERS:
         raise SystemExit(f"unknown tier {tier!r}; choose one of {TIERS}")
+    jobs = default_jobs() if jobs is None else int(jobs)
+    if jobs < 1:
+        raise SystemExit(f"jobs must be at least 1, got {jobs}")
     rd = Path(run_dir) if run_dir is not None else default_run_dir()
-    paths = select(discover(), only)
+    every = discover(directory)
+    paths = select(every, only)
     if fresh is None:
         fresh = not only
     if fresh:
@@ -205,19 +258,61 @@ def run_all(tier: str = "smoke", only: Sequence[str] | None = None, run_dir: Pat
         st = rd / "notebooks" / "status.json"
         if st.exists():
             st.unlink()
-    results = []
-    total = len(paths)
+    selected = {p.stem for p in paths}
+    # a dependency outside the selection ran earlier (or not at all): nothing to wait for
+    waits = {p.stem: [a for a in runs_after(p, [q.stem for q in every]) if a in selected] for p in paths}
+    kw = {"tier": tier, "run_dir": rd, "timeout": timeout, "params": params}
+    total, number = len(paths), {p.stem: i for i, p in enumerate(paths, 1)}
+    done: dict[str, NotebookResult] = {}
+    pending = list(paths)
     t_all = time.time()
-    for i, p in enumerate(paths, 1):
-        print(f"[{i}/{total}] {p.stem} ...", flush=True)
-        r = execute(p, tier=tier, run_dir=rd, timeout=timeout, params=params)
-        results.append(r)
+
+    def started(p: Path) -> None:
+        print(f"[{number[p.stem]}/{total}] {p.stem} ...", flush=True)
+
+    def finished(r: NotebookResult) -> None:
+        done[r.name] = r
         mark = "ok" if r.ok else "FAILED"
-        print(f"[{i}/{total}] {p.stem}: {mark} in {r.seconds:.1f} s ({r.cells} cells) -> {r.output}", flush=True)
+        print(f"[{number[r.name]}/{total}] {r.name}: {mark} in {r.seconds:.1f} s ({r.cells} cells) -> {r.output}",
+              flush=True)
         if not r.ok:
             print("      " + r.error.replace("\n", "\n      "), flush=True)
-        _update_status(rd, results, tier)
-    print(f"notebooks: {sum(r.ok for r in results)}/{total} ok in {time.time() - t_all:.1f} s", flush=True)
+        _update_status(rd, [done[p.stem] for p in paths if p.stem in done], tier)
+
+    if jobs == 1 or total <= 1:
+        for p in pending:          # in order, so every dependency has finished before its dependant
+            started(p)
+            finished(_execute_safely(p, **kw))
+    else:
+        # spawn, not fork: the caller may hold torch's threads; the workers only drive kernels
+        with ProcessPoolExecutor(max_workers=min(jobs, total), mp_context=multiprocessing.get_context("spawn")) as pool:
+            running = {}
+            awaited = {a for w in waits.values() for a in w}
+            while pending or running:
+                ready = [p for p in pending if all(a in done for a in waits[p.stem])]
+                # notebooks that others wait for first: they start the longest chains
+                for p in sorted(ready, key=lambda p: p.stem not in awaited):
+                    if len(running) >= jobs:
+                        break
+                    pending.remove(p)
+                    started(p)
+                    try:
+                        running[pool.submit(_execute_safely, p, progress=False, **kw)] = p
+                    except RuntimeError as e:  # the pool broke when a worker died
+                        finished(NotebookResult(p.stem, False, 0.0, "", f"{type(e).__name__}: {e}", tier))
+                if not running:
+                    continue
+                ended, _ = wait(running, return_when=FIRST_COMPLETED)
+                for f in ended:
+                    p = running.pop(f)
+                    try:
+                        r = f.result()
+                    except Exception as e:  # the worker process itself died
+                        r = NotebookResult(p.stem, False, 0.0, "", f"{type(e).__name__}: {e}", tier)
+                    finished(r)
+    results = [done[p.stem] for p in paths]
+    print(f"notebooks: {sum(r.ok for r in results)}/{total} ok in {time.time() - t_all:.1f} s"
+          f" ({min(jobs, total)} at a time)", flush=True)
     return results
 
 
@@ -228,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", action="append", default=None, help="notebook number or name (repeatable)")
     ap.add_argument("--run-dir", type=Path, default=None)
     ap.add_argument("--timeout", type=int, default=900, help="seconds per cell")
+    ap.add_argument("--jobs", type=int, default=None,
+                    help=f"notebooks run at once (default {default_jobs()} here: one per CPU, at most 4)")
     ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                     help="override a notebook parameter (VALUE is a Python literal)")
     ap.add_argument("--report", action="store_true", help="write the claim report afterwards")
@@ -248,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.run_dir is not None:
         os.environ["FQ_RUN_DIR"] = str(a.run_dir.resolve())
     os.environ["FQ_TIER"] = a.tier
-    results = run_all(a.tier, a.only, a.run_dir, a.timeout, params)
+    results = run_all(a.tier, a.only, a.run_dir, a.timeout, params, jobs=a.jobs)
     if a.report:
         from fq.report import main as report_main
         report_main(([] if a.run_dir is None else ["--run-dir", str(a.run_dir)]) + ["--tier", a.tier])

@@ -198,6 +198,11 @@ def status_of(claim, value: float | None, how: str = "measured", tolerance: floa
 # ---------------------------------------------------------------------------- recording
 
 def _record(claim, payload: dict) -> dict:
+    owner, here = notebook_for(claim), _notebook()
+    if owner and here != owner and here in _SOURCE_NOTEBOOK.values():
+        raise ValueError(f"claim {claim.id!r} ({claim.source}) is recorded by notebook {owner}, not {here}: each "
+                         f"claim has one writer (notebooks run side by side); compute it with "
+                         f"fq.reported.recompute and leave its record to {owner}")
     payload.update({"claim_id": claim.id, "notebook": _notebook(), "tier": _tier(),
                     "time": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")})
     _write_json(run_dir() / "claims" / f"{_safe(claim.id)}.json", payload)

@@ -1,5 +1,7 @@
 # ---
 # jupyter:
+#   fq:
+#     after: [03_fidelity]
 #   jupytext:
 #     formats: py:percent
 #     text_representation:

@@ -67,7 +67,8 @@ a = figures.scatter_labeled(pts.dropna(), x="latency (ms)", y="T4 SR (%)", label
                             title="(a) N1.7 on Orin: latency vs SO-101 T4 success (upper left is better)")
 SOTA = {"BF16 PyTorch": "bf16_pytorch", "HoloQ-VLA": "holoq_vla_port", "DuQuant": "duquant_port", "FQ W4A4": "fq_w4a4",
         "FQ W4A4 + o/d INT8": "fq_w4a4_od_int8"}
-rec = {r["claim_id"]: r["value"] for r in report.record_recomputed([f"tab_sota.n1_7.{k}.avg" for k in SOTA.values()])}
+# Recomputed for the ticks only: these claims are notebook 06's to record.
+rec = {f"tab_sota.n1_7.{k}.avg": recompute(f"tab_sota.n1_7.{k}.avg", claims) for k in SOTA.values()}
 sr = pd.DataFrame([{"method": m + ("†" if k.endswith("_port") else ""), "color": m, "source": s,
                     "LIBERO SR (%)": claims[f"tab_sota.n1_7.{k}.avg"].value if s == "paper" else rec.get(f"tab_sota.n1_7.{k}.avg")}
                    for m, k in SOTA.items() for s in ("paper", "here")])

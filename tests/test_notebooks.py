@@ -104,7 +104,7 @@ def test_report_lists_every_claim(smoke):
 
 def test_reproduce_sh_arguments():
     out = subprocess.run(["bash", str(REPO / "reproduce.sh"), "--help"], capture_output=True, text=True, check=True)
-    assert "smoke" in out.stdout and "--only" in out.stdout
+    assert "smoke" in out.stdout and "--only" in out.stdout and "--jobs N" in out.stdout
     r = subprocess.run(["bash", str(REPO / "reproduce.sh"), "nope"], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown argument" in r.stderr
     subprocess.run(["bash", "-n", str(REPO / "reproduce.sh")], check=True)

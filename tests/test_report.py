@@ -300,3 +300,94 @@ def test_notebook_claims_partition_the_claims_among_the_notebooks():
     robot_threats = [c for c in per["08_real_robot"] if c.source == "sec:threats"]
     assert robot_threats and all(c.id.startswith("text_limitations.") for c in robot_threats)
     assert not any(c.id.startswith("text_limitations.robot.") for c in per["06_libero"])
+
+
+def test_a_kit_notebook_records_only_its_own_claims(run_dir, monkeypatch):
+    """Notebooks run side by side, so a claim has one writer: the notebook notebook_for names."""
+    cid = "tab_sota.n1_7.fq_w4a4.avg"
+    assert report.notebook_for(load_reported()[cid]) == "06_libero"
+    monkeypatch.setenv("FQ_NOTEBOOK", "09_teaser")
+    with pytest.raises(ValueError, match="recorded by notebook 06_libero, not 09_teaser"):
+        report.record_claim(cid, 95.0, how="measured")
+    assert not (run_dir / "claims" / f"{cid}.json").exists()
+    for nb in ("06_libero", "my_scratch"):    # the owner, and a notebook that is not the kit's
+        monkeypatch.setenv("FQ_NOTEBOOK", nb)
+        assert report.record_claim(cid, 95.0, how="measured")["notebook"] == nb
+
+
+def _header(after: str | None) -> str:
+    return f"# ---\n# jupyter:\n#   fq:\n#     after: {after}\n# ---\n\n" if after else ""
+
+
+def test_runs_after_reads_the_header_and_names_the_bad_field(tmp_path):
+    nbs = notebook_runner.discover()
+    waits = {p.stem: notebook_runner.runs_after(p) for p in nbs}
+    assert waits["04_ablations"] == ("03_fidelity",)        # it reuses notebook 03's builds
+    assert all(all(a < n for a in w) for n, w in waits.items())
+    for name in ("01_a", "03_e"):
+        (tmp_path / f"{name}.py").write_text(NB_FAIL)
+    assert notebook_runner.runs_after(tmp_path / "01_a.py") == ()
+    for name, after, match in [("02_b", "[01_a]", None), ("02_c", "[09_none]", "not a notebook here"),
+                               ("02_d", "[03_e]", "numbered before it"), ("02_f", "01_a", "must be a list"),
+                               ("03_e", "[03_e]", "numbered before it")]:
+        p = tmp_path / f"{name}.py"
+        p.write_text(_header(after) + NB_FAIL)
+        if match is None:
+            assert notebook_runner.runs_after(p) == ("01_a",)
+        else:
+            with pytest.raises(ValueError, match=match) as e:
+                notebook_runner.runs_after(p)
+            assert str(p) in str(e.value) and "fq.after" in str(e.value)
+
+
+# 01 waits for a file 03 writes (so it can finish only when the two run side by side, unless told not to
+# wait); 02 waits for 01 by its header and checks 01's marker; 03 writes its file and then fails.
+NB_PEER = '''# %% tags=["parameters"]
+TIER = "smoke"
+WAIT_FOR_PEER = True
+# %%
+import os, time
+from pathlib import Path
+rd = Path(os.environ["FQ_RUN_DIR"])
+t0 = time.time()
+while WAIT_FOR_PEER and not (rd / "03.started").exists():
+    assert time.time() - t0 < 120, "03_free never ran beside 01_first"
+    time.sleep(0.05)
+(rd / "01.done").write_text("1")
+'''
+NB_AFTER = '''# %% tags=["parameters"]
+TIER = "smoke"
+# %%
+import os
+from pathlib import Path
+assert (Path(os.environ["FQ_RUN_DIR"]) / "01.done").exists(), "started before 01_first finished"
+'''
+NB_FREE = '''# %% tags=["parameters"]
+TIER = "smoke"
+# %%
+import os
+from pathlib import Path
+(Path(os.environ["FQ_RUN_DIR"]) / "03.started").write_text("1")
+raise RuntimeError("03 fails on purpose")
+'''
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("jobs", [2, 1])
+def test_run_all_side_by_side_keeps_the_header_order(tmp_path, run_dir, jobs, capsys):
+    d = tmp_path / "nbs"
+    d.mkdir()
+    (d / "01_first.py").write_text(_header(None) + NB_PEER)
+    (d / "02_after.py").write_text(_header("[01_first]") + NB_AFTER)
+    (d / "03_free.py").write_text(_header(None) + NB_FREE)
+    params = {"WAIT_FOR_PEER": jobs > 1}
+    results = notebook_runner.run_all("smoke", run_dir=run_dir, timeout=180, jobs=jobs, directory=d, params=params)
+    assert [r.name for r in results] == ["01_first", "02_after", "03_free"]
+    assert [r.ok for r in results] == [True, True, False], [r.error for r in results]
+    assert "03 fails on purpose" in results[2].error
+    status = json.loads((run_dir / "notebooks" / "status.json").read_text())
+    assert [(n["name"], n["ok"]) for n in status["notebooks"]] == [(r.name, r.ok) for r in results]
+    out = capsys.readouterr().out
+    assert f"notebooks: 2/3 ok in" in out and f"({jobs} at a time)" in out
+    if jobs == 1:    # in numbered order
+        assert out.index("01_first: ok") < out.index("[2/3] 02_after ...") < out.index("[3/3] 03_free ...")
