@@ -531,7 +531,7 @@ def test_dispatch_table_refuses_a_configuration_without_an_instance(tmp_path, en
     is installed (not at the first GEMM of that shape), names the file and entry, and keeps the
     table it held."""
     import json
-    good = {"bits": 4, "M": 16, "K": 1024, "N": 512, "kind": 3, "p": [1, 1, 64], "split": 2}
+    good = {"bits": 4, "M": 32, "K": 1024, "N": 512, "kind": 3, "p": [1, 1, 64], "split": 2}  # no entry's shape
     table = tmp_path / "t.json"
     table.write_text(json.dumps({"device": torch.cuda.get_device_name(), "configs": [good, entry]}))
     ok = tmp_path / "ok.json"
