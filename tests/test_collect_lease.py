@@ -36,16 +36,16 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
                                                   "measured": [{"swept": [[4, m, 1536, 1536] for m in swept]}]}))
     (work / "policy" / "policy-pi05.log").write_text("pi05 rc=0\n")
     (work / "policy" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
-    (work / "policy" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
+    (work / "policy" / "policy-pi05-h100-2026-12-18.json").write_text(
         json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234"}))
     (work / "policy-guards").mkdir()  # the same run with tensor guards only (lease.sh part "guards")
     (work / "policy-guards" / "policy-pi05.log").write_text("pi05 rc=0\n")
     (work / "policy-guards" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
-    (work / "policy-guards" / "policy-pi05-NVIDIA_H100-2026-12-18.json").write_text(
+    (work / "policy-guards" / "policy-pi05-h100-2026-12-18.json").write_text(
         json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234", "guards": "tensors"}))
     (work / "policy-stock").mkdir()  # GR00T with lerobot's own backbone forward (lease.sh part "stock")
     (work / "policy-stock" / "policy-groot_n17.log").write_text("groot_n17 rc=0\n")
-    (work / "policy-stock" / "policy-groot_n17-stock_forwards-NVIDIA_H100-2026-12-18.json").write_text(
+    (work / "policy-stock" / "policy-groot_n17-stock_forwards-h100-2026-12-18.json").write_text(
         json.dumps({"policy": "groot_n17", "arms": {}, "engine_forwards": False}))
     tgz = tmp_path / name
     with tarfile.open(tgz, "w:gz") as tf:
@@ -57,19 +57,19 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
     out, tdir = tmp_path / "bench", tmp_path / "tuning"
     filed = cl.collect(_lease(tmp_path), "f00dbee", "2026-12-18", out, ship_table=True, tuning_dir=tdir)
     names = sorted(p.name for p in filed if p.parent == out)
-    assert names == ["gpu-tests-h100-2026-12-18.log", "gpu-tests-layout-h100-2026-12-18.log",
+    assert names == sorted(["gpu-tests-h100-2026-12-18.log", "gpu-tests-layout-h100-2026-12-18.log",
                      "policy-groot_n17-h100-2026-12-18-stock.log",
-                     "policy-groot_n17-stock_forwards-NVIDIA_H100-2026-12-18.json", "policy-pi05-NVIDIA_H100-2026-12-18-guards.json",
-                     "policy-pi05-NVIDIA_H100-2026-12-18.json",
+                     "policy-groot_n17-stock_forwards-h100-2026-12-18.json", "policy-pi05-h100-2026-12-18-guards.json",
+                     "policy-pi05-h100-2026-12-18.json",
                      "policy-pi05-h100-2026-12-18-guards.log", "policy-pi05-h100-2026-12-18.log",
                      "sweep-m41-h100-2026-12-18.json", "sweep-m41-h100-2026-12-18.log",
                      "sweep-w4a16-h100-2026-12-18.json",
                      "trace-pi05-fq_w4a4-h100-2026-12-18-guards.json.gz",
-                     "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json"]
-    assert json.loads((out / "policy-pi05-NVIDIA_H100-2026-12-18-guards.json").read_text())["guards"] == "tensors"
+                     "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json"])
+    assert json.loads((out / "policy-pi05-h100-2026-12-18-guards.json").read_text())["guards"] == "tensors"
     assert json.loads((out / "sweep-m41-h100-2026-12-18.json").read_text())["commit"] == "f00dbee"
     # a file that names its commit keeps it
-    assert json.loads((out / "policy-pi05-NVIDIA_H100-2026-12-18.json").read_text())["commit"] == "abc1234"
+    assert json.loads((out / "policy-pi05-h100-2026-12-18.json").read_text())["commit"] == "abc1234"
     dev, rows = kernels.read_tuning(tdir / "h100.json")
     assert dev == DEV and [r[1] for r in rows] == [41] and rows[0][4] == 9
 

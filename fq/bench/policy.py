@@ -577,13 +577,15 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
 
 
 def _write(result: dict, out_dir: Path | None, partial: bool) -> None:
-    """results/bench/policy-<policy>[-stock_forwards]-<device>-<date>.json (rewritten after every arm)."""
+    """results/bench/policy-<policy>[-stock_forwards]-<device>-<date>.json (rewritten after every arm;
+    the device as the kernel benchmark names it, e.g. h100)."""
+    from fq.bench.kernels import device_slug
     if out_dir is None:
         return
     out_dir.mkdir(parents=True, exist_ok=True)
     size = "" if result.get("size", "full") == "full" else f"-{result['size']}"
     stock = "" if result.get("engine_forwards", True) else "-stock_forwards"
-    name = f"policy-{result['policy']}{size}{stock}-{result['device'].replace(' ', '_')}-{result['date']}.json"
+    name = f"policy-{result['policy']}{size}{stock}-{device_slug(result['device'])}-{result['date']}.json"
     result["partial"] = partial
     (out_dir / name).write_text(json.dumps(result, indent=1, default=str))
     result["written"] = str(out_dir / name)
