@@ -28,6 +28,7 @@ def test_cached_backend_returns_the_first_outputs():
 
 @pytest.mark.slow
 def test_overhead_bench_times_compiled_calls_with_no_kernel_work(tmp_path):
+    from fq.adapters.pi05 import PI05Adapter
     from fq.bench.overhead import run, table
     res = run("pi05", ["compiled_bf16", "fq_w4a4"], calls=2, repeats=2, rounds=2, depth="tiny", out_dir=tmp_path)
     written = json.loads((tmp_path / f"overhead-pi05-tiny_depth-cpu-{res['date']}.json").read_text())
@@ -40,8 +41,17 @@ def test_overhead_bench_times_compiled_calls_with_no_kernel_work(tmp_path):
         assert len(r["call_ms_min_by_round"]) == 2 and r["call_ms"]["min"] == min(r["call_ms_min_by_round"])
         assert sum(c["min"] for c in r["components"].values()) < r["call_ms"]["median"]
     assert res["arms"]["compiled_bf16"]["call_ratio_vs_compiled_bf16"] == 1.0
+    # the guard tree of each target, checked against the call's own arguments: the fq modules'
+    # attributes add guards to every target that runs a quantized site, none to embed_prefix's
+    g = {arm: r["guards"] for arm, r in res["arms"].items()}
+    assert set(g["fq_w4a4"]) == {f"{p}.{m}" for p, m in PI05Adapter.compile_targets}
+    for arm in g:
+        assert all(0 < v["check_ms"]["min"] <= v["check_ms"]["median"] for v in g[arm].values()), arm
+    assert g["fq_w4a4"]["model.denoise_step"]["lines"] > g["compiled_bf16"]["model.denoise_step"]["lines"]
+    assert g["fq_w4a4"]["model.embed_prefix"]["lines"] == g["compiled_bf16"]["model.embed_prefix"]["lines"]
     out = table(res).splitlines()
-    assert out[-1].startswith("whole call / compiled BF16") and any("model.denoise_step" in x for x in out)
+    assert any(x.startswith("whole call / compiled BF16") for x in out) and any("model.denoise_step" in x for x in out)
+    assert "guard check" in "\n".join(out) and out[-1].lstrip().startswith("model.")
 
 
 def test_unknown_arm_or_depth_is_refused():

@@ -25,6 +25,7 @@ import gc
 import json
 import platform
 import statistics
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -98,6 +99,56 @@ def _uncompile(model, targets) -> None:
         (model.get_submodule(path) if path else model).__dict__.pop(method, None)
 
 
+def guard_checks(model, targets, call, *, repeats: int, checks: int = 100) -> dict:
+    """Per compile target: Dynamo's guard tree for this call (its printed lines, a measure of its
+    size) and the CPU ms of one ``check()`` of it against the call's own arguments (the minimum
+    and the median over ``repeats`` of the mean over ``checks`` checks). One observation-to-action
+    call with a spy on each compiled target records those arguments; the entry whose guards accept
+    them is the one a real call runs."""
+    import inspect
+
+    from torch._dynamo.eval_frame import _debug_get_cache_entry_list
+    seen: dict[tuple, dict] = {}
+    spied = []
+    for path, method in targets:
+        mod = model.get_submodule(path) if path else model
+        compiled = mod.__dict__[method]
+
+        def spy(*a, _key=(path, method), _c=compiled, _mod=mod, _m=method, **k):
+            if _key not in seen:
+                bound = inspect.signature(getattr(type(_mod), _m)).bind(_mod, *a, **k)
+                bound.apply_defaults()
+                seen[_key] = dict(bound.arguments)
+            return _c(*a, **k)
+        mod.__dict__[method] = spy
+        spied.append((mod, method, compiled))
+    try:
+        call()
+    finally:
+        for mod, method, compiled in spied:
+            mod.__dict__[method] = compiled
+    out = {}
+    for (path, method), (mod, _, _) in zip(targets, spied):
+        args = seen.get((path, method))
+        if args is None:
+            continue  # not called by this policy's call
+        code = getattr(type(mod), method).__code__
+        manager = next((e.guard_manager for e in _debug_get_cache_entry_list(code)
+                        if e.guard_manager.check(args)), None)
+        if manager is None:
+            raise RuntimeError(f"{path}.{method}: no compiled entry accepts the call's arguments "
+                               f"(they changed between the call and the check)")
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(checks):
+                manager.check(args)
+            times.append((time.perf_counter() - t0) / checks * 1e3)
+        out[f"{path}.{method}"] = {"lines": len(str(manager).splitlines()),
+                                   "check_ms": {"min": min(times), "median": statistics.median(times)}}
+    return out
+
+
 def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, targets=None) -> dict:
     """One built arm: compile its targets (outputs cached), then CPU ms per observation-to-action
     call in each compile target, in the rest (glue) and in the whole call, each the minimum and
@@ -124,6 +175,8 @@ def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, 
         finally:
             gc.enable()
         kernel_calls = sum(CALLS.values())
+        with torch.no_grad():   # the calls' own grad mode, which the guards check
+            guard = guard_checks(model, targets, call, repeats=repeats)
     finally:
         _uncompile(model, targets)
         torch._dynamo.reset()
@@ -137,6 +190,7 @@ def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, 
             "rest_ms": agg(r["components_rest_ms"] for r in runs),
             "call_ms": agg(r["components_call_ms"] for r in runs),
             "compile_stats": stats,
+            "guards": guard,
             # the stand-ins must not run once compiled (the backend returns cached outputs): a call
             # here means fq work ran eagerly between the targets, and its tensor work is in the time
             "stand_in_calls_while_timed": kernel_calls}
@@ -229,6 +283,12 @@ def table(result: dict) -> str:
     if "compiled_bf16" in arms:
         lines.append(row("whole call / compiled BF16",
                          (f"{r['call_ratio_vs_compiled_bf16']:9.2f}{'':9s}" for r in arms.values())))
+    targets = list(dict.fromkeys(n for r in arms.values() for n in r.get("guards", {})))
+    if targets:
+        lines.append("Dynamo's guard check of one call of each target: CPU ms (lines of the guard tree)")
+        for n in targets:
+            lines.append(row(f"  {n}", (f"{r['guards'][n]['check_ms']['min']:9.4f} ({r['guards'][n]['lines']:>5d})  "
+                                        if n in r.get("guards", {}) else f"{'-':>18s}" for r in arms.values())))
     for a, r in arms.items():
         if r["stand_in_calls_while_timed"]:
             lines.append(f"{a}: {r['stand_in_calls_while_timed']} fq kernel calls ran eagerly while timed")
