@@ -49,6 +49,9 @@ def test_overhead_bench_times_compiled_calls_with_no_kernel_work(tmp_path):
         assert all(0 < v["check_ms"]["min"] <= v["check_ms"]["median"] for v in g[arm].values()), arm
     assert g["fq_w4a4"]["model.denoise_step"]["lines"] > g["compiled_bf16"]["model.denoise_step"]["lines"]
     assert g["fq_w4a4"]["model.embed_prefix"]["lines"] == g["compiled_bf16"]["model.embed_prefix"]["lines"]
+    inputs = {arm: r["compile_stats"]["graph_inputs"] for arm, r in res["arms"].items()}
+    assert len(inputs["fq_w4a4"]) == res["arms"]["fq_w4a4"]["compile_stats"]["unique_graphs"]
+    assert inputs["fq_w4a4"][0] == inputs["compiled_bf16"][0]   # embed_prefix: nothing quantized
     out = table(res).splitlines()
     assert any(x.startswith("whole call / compiled BF16") for x in out) and any("model.denoise_step" in x for x in out)
     assert "guard check" in "\n".join(out) and out[-1].lstrip().startswith("model.")
@@ -76,5 +79,10 @@ def test_forwards_both_times_the_engine_and_the_stock_forwards_in_the_same_round
     assert engine["compile_stats"]["graph_breaks"] == 0 and engine["compile_stats"]["unique_graphs"] == 3
     assert stock["compile_stats"]["graph_breaks"] > 0 and stock["compile_stats"]["unique_graphs"] > 3
     assert stock["stand_in_calls_while_timed"] == engine["stand_in_calls_while_timed"] == 0
+    # the backbone's guards are timed; the action head's method sits under torch.no_grad(), so its
+    # entry is on the decorator's frame and it is listed as not timed, with the reason
+    assert engine["guards"]["backbone.forward_with_layout"]["check_ms"]["min"] > 0
+    assert engine["guards"]["action_head.get_action_with_features"]["check_ms"] is None
+    assert "decorated" in engine["guards"]["action_head.get_action_with_features"]["note"]
     with pytest.raises(ValueError, match="forwards"):
         run("groot_n17", ["compiled_bf16"], depth="tiny", forwards="some")

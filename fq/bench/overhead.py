@@ -61,9 +61,16 @@ def full_depth_spec(policy: str):
     raise ValueError(f"unknown policy {policy!r} (known: groot_n17, pi05)")
 
 
+#: the number of inputs of each graph :func:`_returns_first_outputs` compiled, in compile order
+#: (Dynamo lifts every parameter and buffer a graph reads into an input; on the GPU each is an
+#: address the CUDA-graph replay checks)
+GRAPH_INPUTS: list[int] = []
+
+
 def _returns_first_outputs(gm, example_inputs):
     """A torch.compile backend whose compiled graph returns what the graph computed on its first
     call: a later call costs Dynamo's guards and the call itself, no tensor work."""
+    GRAPH_INPUTS.append(len(example_inputs))
     out = gm(*example_inputs)
     return lambda *args: out
 
@@ -104,7 +111,9 @@ def guard_checks(model, targets, call, *, repeats: int, checks: int = 100) -> di
     size) and the CPU ms of one ``check()`` of it against the call's own arguments (the minimum
     and the median over ``repeats`` of the mean over ``checks`` checks). One observation-to-action
     call with a spy on each compiled target records those arguments; the entry whose guards accept
-    them is the one a real call runs."""
+    them is the one a real call runs. A target whose own code holds no compiled entry (a method
+    under a decorator such as ``torch.no_grad()``, whose frame Dynamo compiled instead) is listed
+    with ``check_ms`` None and a note."""
     import inspect
 
     from torch._dynamo.eval_frame import _debug_get_cache_entry_list
@@ -116,7 +125,7 @@ def guard_checks(model, targets, call, *, repeats: int, checks: int = 100) -> di
 
         def spy(*a, _key=(path, method), _c=compiled, _mod=mod, _m=method, **k):
             if _key not in seen:
-                bound = inspect.signature(getattr(type(_mod), _m)).bind(_mod, *a, **k)
+                bound = inspect.signature(inspect.unwrap(getattr(type(_mod), _m))).bind(_mod, *a, **k)
                 bound.apply_defaults()
                 seen[_key] = dict(bound.arguments)
             return _c(*a, **k)
@@ -132,12 +141,16 @@ def guard_checks(model, targets, call, *, repeats: int, checks: int = 100) -> di
         args = seen.get((path, method))
         if args is None:
             continue  # not called by this policy's call
-        code = getattr(type(mod), method).__code__
-        manager = next((e.guard_manager for e in _debug_get_cache_entry_list(code)
-                        if e.guard_manager.check(args)), None)
+        code = inspect.unwrap(getattr(type(mod), method)).__code__   # under decorators such as no_grad
+        entries = _debug_get_cache_entry_list(code)
+        if not entries:  # e.g. a method under torch.no_grad(): Dynamo's entry sits on the decorator's frame
+            out[f"{path}.{method}"] = {"lines": None, "check_ms": None,
+                                       "note": "no compiled entry on the method's own code (decorated?)"}
+            continue
+        manager = next((e.guard_manager for e in entries if e.guard_manager.check(args)), None)
         if manager is None:
-            raise RuntimeError(f"{path}.{method}: no compiled entry accepts the call's arguments "
-                               f"(they changed between the call and the check)")
+            why = [e.guard_manager.check_verbose(args).verbose_code_parts[:2] for e in entries]
+            raise RuntimeError(f"{path}.{method}: no compiled entry accepts the call's arguments: {why}")
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
@@ -161,11 +174,13 @@ def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, 
     targets = adapter.compile_targets if targets is None else targets
     torch._dynamo.reset()
     counters.clear()
+    GRAPH_INPUTS.clear()
     compile_model(model, targets, "default", backend=_returns_first_outputs, guards=guards)
     try:
         for _ in range(3):
             call()
         stats = compile_stats()
+        stats["graph_inputs"] = list(GRAPH_INPUTS)
         CALLS.clear()
         gc.collect()
         gc.disable()
@@ -288,7 +303,8 @@ def table(result: dict) -> str:
         lines.append("Dynamo's guard check of one call of each target: CPU ms (lines of the guard tree)")
         for n in targets:
             lines.append(row(f"  {n}", (f"{r['guards'][n]['check_ms']['min']:9.4f} ({r['guards'][n]['lines']:>5d})  "
-                                        if n in r.get("guards", {}) else f"{'-':>18s}" for r in arms.values())))
+                                        if r.get("guards", {}).get(n, {}).get("check_ms") else f"{'-':>18s}"
+                                        for r in arms.values())))
     for a, r in arms.items():
         if r["stand_in_calls_while_timed"]:
             lines.append(f"{a}: {r['stand_in_calls_while_timed']} fq kernel calls ran eagerly while timed")
