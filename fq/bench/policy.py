@@ -579,7 +579,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
 def _write(result: dict, out_dir: Path | None, partial: bool) -> None:
     """results/bench/policy-<policy>[-stock_forwards]-<device>-<date>.json (rewritten after every arm;
     the device as the kernel benchmark names it, e.g. h100)."""
-    from fq.bench.kernels import device_slug
+    from .kernels import device_slug
     if out_dir is None:
         return
     out_dir.mkdir(parents=True, exist_ok=True)
