@@ -31,6 +31,9 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "sweep-m41.log").write_text("sweep 4 41 1536 1536 kind 9 3.4 us\n")
     (work / "sweep-w4a16").mkdir()
     (work / "sweep-w4a16" / "kernels-h100-2026-12-18-no-table.json").write_text(json.dumps({"sweep": [], "device": device}))
+    (work / "sweep-main").mkdir()  # a sweep of the main table's shapes (fq.bench kernels --sweep --out sweep-main)
+    (work / "sweep-main" / "kernels-h100-2026-12-18.json").write_text(json.dumps({"sweep": [], "device": device}))
+    (work / "sweep-main.log").write_text("sweep n17.llm.o M=256 W4: auto 11.0 us\n")
     (work / "tuning.json").write_text(json.dumps({"device": table_device,
                                                   "configs": [_entry(m, base + m / 100) for m in entries],
                                                   "measured": [{"swept": [[4, m, 1536, 1536] for m in swept]}]}))
@@ -64,6 +67,7 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
                      "policy-pi05-h100-2026-12-18-guards.log", "policy-pi05-h100-2026-12-18.log",
                      "sweep-m41-h100-2026-12-18.json", "sweep-m41-h100-2026-12-18.log",
                      "sweep-w4a16-h100-2026-12-18.json",
+                     "sweep-main-h100-2026-12-18.json", "sweep-main-h100-2026-12-18.log",
                      "trace-pi05-fq_w4a4-h100-2026-12-18-guards.json.gz",
                      "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json"])
     assert json.loads((out / "policy-pi05-h100-2026-12-18-guards.json").read_text())["guards"] == "tensors"

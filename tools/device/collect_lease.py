@@ -5,7 +5,8 @@
 Names carry the device (from the lease's nvidia-smi line), the date and, where the file itself does
 not record it, nothing else: the GPU-test log becomes gpu-tests-<device>-<date>.log (the layout
 forward's gpu-tests-layout-<device>-<date>.log), each sweep's
-JSON and log sweep-m<M>-<device>-<date>.json/.log (the W4A16 ones sweep-w4a16-...), the dispatch
+JSON and log sweep-m<M>-<device>-<date>.json/.log (the W4A16 ones sweep-w4a16-..., a sweep of the main
+table's shapes sweep-main-...), the dispatch
 table tuning-<device>-<date>.json, the kernel and policy benchmark JSONs keep their own names; the
 policy logs and the Chrome traces of the profiled calls get device and date
 (trace-<policy>-<arm>-<device>-<date>.json.gz). A name already taken gets a letter (b, c, ...), so
@@ -95,13 +96,13 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
         if (work / "layout-tests.log").is_file():  # GR00T's backbone layout forward on CUDA
             put(work / "layout-tests.log", f"gpu-tests-layout-{slug}-{date}.log")
         for d in sorted(work.glob("sweep-*")):
-            m = re.fullmatch(r"sweep-(m\d+|w4a16)", d.name)
+            m = re.fullmatch(r"sweep-(m\d+|w4a16|main)", d.name)
             if m and d.is_dir():
                 for j in sorted(d.glob("*.json")):
                     print_sweep(put(j, f"sweep-{m.group(1)}-{slug}-{date}.json", json_commit=True))
             # the sweep's log keeps a line per measured record: all that a sweep cut short
             # before it wrote its JSON leaves
-            m = re.fullmatch(r"sweep-(m\d+|w4a16)\.log", d.name)
+            m = re.fullmatch(r"sweep-(m\d+|w4a16|main)\.log", d.name)
             if m and d.is_file():
                 put(d, f"sweep-{m.group(1)}-{slug}-{date}.log")
         table = work / "tuning.json"
