@@ -86,3 +86,17 @@ def test_select_shapes_takes_names_and_k_by_n():
     assert got["pi05.exp.down"] == SHAPES["pi05.exp.down"] and got["2048x1024"] == (2048, 1024)
     with pytest.raises(ValueError, match="unknown shape 'pi05.nope'"):
         select_shapes("pi05.nope")
+
+
+def test_wgmma_split_cfgs_only_where_the_tiles_leave_sms_idle():
+    from fq.bench.kernels import wgmma_split_cfgs
+    # GR00T's language model at 167 tokens, N = 2048: 64 x 64 tiles are 3 x 32 = 96 CTAs on 132 SMs
+    cfgs = wgmma_split_cfgs(167, 6144, 2048, 132)
+    assert cfgs and {c[0] for c in cfgs} == {3, 7}
+    for kind, wgm, wgn, bn, split in cfgs:
+        tiles = -(-167 // (64 * wgm)) * -(-2048 // (bn * wgn))  # counted again, by hand
+        assert tiles < 132 and split >= 2 and tiles * split <= 264 and 6144 // 128 >= 2 * split
+    assert (3, 1, 1, 64, 2) in cfgs and (3, 1, 1, 64, 3) not in cfgs  # 96 x 3 > 2 waves
+    # a wide output already fills the GPU, and K of two chunks cannot be split keeping two each
+    assert wgmma_split_cfgs(1024, 2048, 2048, 132) == []
+    assert wgmma_split_cfgs(167, 256, 2048, 132) == []

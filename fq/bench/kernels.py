@@ -235,6 +235,23 @@ def sweep_point(base: dict, cands, auto, weights, check, log=print, label: str =
     return recs
 
 
+def wgmma_split_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
+    """Split-K configurations of the wgmma kernel (kinds 3 and 7) above 64 tokens: the narrow
+    tiles, each split that keeps two 128-channel chunks per CTA, where the unsplit tiles fill
+    less than one wave of ``sms`` CTAs and the split ones at most two (a narrow output at 167
+    tokens: N = 2048 in 64-row tiles is 96 CTAs for 132 SMs)."""
+    chunks = (K + 127) // 128
+    out = []
+    for wgm, wgn, bn in ((1, 1, 64), (1, 2, 64), (1, 1, 128)):
+        tiles = -(-M // (64 * wgm)) * -(-N // (bn * wgn))
+        if tiles >= sms:
+            continue
+        for split in (2, 3, 4, 6, 8):
+            if 2 * split <= chunks and tiles * split <= 2 * sms:
+                out += [(3, wgm, wgn, bn, split), (7, wgm, wgn, bn, split)]
+    return out
+
+
 def run_sweep(shapes, ms, log=print, skip_kinds=()):
     """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
     ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run).
@@ -246,6 +263,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
     from fq.quant import pack_int4
     out = []
     cc = torch.cuda.get_device_capability()
+    sms = torch.cuda.get_device_properties(0).multi_processor_count
     for name, (K, N) in shapes.items():
         g = torch.Generator(device="cuda").manual_seed(99)
         w4_codes = [torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g) for _ in range(NCOPY)]
@@ -280,6 +298,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                     cfgs.append((7, wgm, wgn, bn))  # INT4 unpacked by producer-warpgroup warps (INT4 only)
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
+                cfgs += wgmma_split_cfgs(M, K, N, sms)
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
