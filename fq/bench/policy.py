@@ -11,7 +11,7 @@ kernels' work does not depend on how codes were chosen: said in the output) and 
 correctness gate: their kernel path against the fq reference path on one observation.
 
 Per arm it also records ``build_s`` (load + quantize), ``first_call_s`` (the first call, with
-compilation and CUDA-graph capture) and, after the timed iterations, a short profiling pass:
+compilation and CUDA-graph capture; ``compile_phase_s`` says which compilation phases took it) and, after the timed iterations, a short profiling pass:
 ``components`` times every compile target the adapter names (compiled or not) per
 observation-to-action call, and on CUDA ``kernels`` sums one call's kernel time by category
 (fq kernels, float GEMM, attention, other) with the fq prologue launch count.
@@ -125,6 +125,22 @@ def compile_stats() -> dict:
             "cudagraph_skips": int(counters["inductor"]["cudagraph_skips"]),
             "cudagraph_partitions": int(counters["inductor"]["cudagraph_partitions"]),
             "cudagraph_non_static_inputs": int(counters["inductor"]["cudagraph_recorded_non_static_inputs"])}
+
+
+def compile_time_mark() -> dict[str, int]:
+    """How many timings of each compilation phase torch has recorded so far (the mark
+    :func:`compile_phase_seconds` counts from)."""
+    from torch._dynamo.utils import compilation_time_metrics
+    return {k: len(v) for k, v in compilation_time_metrics.items()}
+
+
+def compile_phase_seconds(mark: dict[str, int], top: int = 8) -> dict[str, float]:
+    """Seconds spent in each compilation phase torch times (Dynamo's tracing, Inductor's
+    ``compile_fx``, code generation, ...; the phases nest, so they do not add up) since ``mark``,
+    the ``top`` longest: where an arm's first call goes."""
+    from torch._dynamo.utils import compilation_time_metrics
+    spent = {k: float(sum(v[mark.get(k, 0):])) for k, v in compilation_time_metrics.items()}
+    return {k: round(t, 3) for k, t in sorted(spent.items(), key=lambda kv: -kv[1])[:top] if t > 0}
 
 
 def latency_targets(adapter, scope: str = "components", engine_forwards: bool = True) -> tuple:
@@ -534,6 +550,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             if compiled:
                 from torch._dynamo.utils import counters
                 counters.clear()  # compile_stats() then counts this arm's compilation only
+                time_mark = compile_time_mark()
                 compile_model(model, targets, compile_mode, compile_backend, guards)
                 rec["compile_mode"] = compile_mode
                 rec["compile_backend"] = compile_backend
@@ -550,6 +567,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             rec.update(time_call(observation_to_action, warmup, iterations, dev))
             if compiled:  # everything the warm-up and timed calls compiled (before any profiling pass)
                 rec["compile_stats"] = compile_stats()
+                rec["compile_phase_s"] = compile_phase_seconds(time_mark)
             if dev.type == "cuda":
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
