@@ -6,6 +6,8 @@
 #    instead of "tests": the smoke run alone, so a kind that faults stays out of the sweep);
 # 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 50 and 41 first, then
 #    the W4A16 modulation GEMVs (tools/device/tune_dispatch.sh -> tuning.json);
+#    (merged into the table shipped for this GPU, if any: TABLE names another start; "mainsweep"
+#    adds every configuration at the main table's 256 and 1024 tokens, for the automatic rules);
 # 3. the policies' compiled BF16 and FQ W4A4 arms, run with that table (tools/device/policy_bench.sh;
 #    POLICIES, default "groot_n17 pi05"). With "policy" in PARTS the sweeps leave the policies
 #    the time their arms took on 2026-12-14 (POLICY_RESERVE_S overrides it), so a short lease
@@ -49,7 +51,17 @@ elif [[ "$parts" == *" smoke "* ]]; then  # the smoke run alone: a faulting kind
   echo "smoke done at $(( $(date +%s) - t0 ))s"
 fi
 table="$WORK/tuning.json"
-[[ -n "${TABLE:-}" && -s "$TABLE" ]] && cp "$TABLE" "$table"
+if [[ -n "${TABLE:-}" && -s "$TABLE" ]]; then
+  cp "$TABLE" "$table"
+elif [[ ! -s "$table" && -s "$WORK/gpu.txt" ]]; then
+  # the table shipped for this GPU (fq/kernel_tuning/, its "device" field): the sweeps merge into
+  # it, so the policies, which then run with this one table, keep its entries
+  shipped=$(python3 -c 'import glob, json, sys
+name = [l.split(",")[0].strip() for l in open(sys.argv[1]) if l.strip() and not l.startswith("name")][0]
+print(next((f for f in sorted(glob.glob("fq/kernel_tuning/*.json")) if json.load(open(f)).get("device") == name), ""))' \
+    "$WORK/gpu.txt" 2>/dev/null)
+  [[ -n "$shipped" ]] && cp "$shipped" "$table" && echo "sweeps merge into $shipped"
+fi
 # What the policy part needs, from the two arms' build, compile and first calls plus the timed ones
 # on the H100 on 2026-12-14 (results/bench/policy-*-h100-2026-12-14*.json): pi0.5 about 200 s,
 # GR00T N1.7 about 380 s (its compiled first calls took 112 s and 142 s).
@@ -75,6 +87,13 @@ if [[ "$parts" == *" sweep "* ]]; then
   else
     echo "sweep skipped: $(left)s left, ${reserve}s kept for the policies (POLICY_RESERVE_S)"
   fi
+fi
+# (PARTS with "mainsweep") every configuration at the main table's 256 and 1024 tokens, for the
+# automatic rules above 64 tokens (no table entry: the benchmark's M are not the policies')
+if [[ "$parts" == *" mainsweep "* && $(sweep_left) -ge 60 ]]; then
+  timeout $(( $(sweep_left) - 10 )) python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep --ms 256,1024 \
+    --skip-kinds "$(cat "$WORK/skip_kinds" 2>/dev/null)" --out "$WORK/sweep-main" > "$WORK/sweep-main.log" 2>&1
+  echo "main-shape sweep rc=$? at $(( $(date +%s) - t0 ))s"; grep '^sweep ' "$WORK/sweep-main.log"
 fi
 echo "sweeps done at $(( $(date +%s) - t0 ))s"
 # the swept table where the extension accepts it (a refused one would fail every later part)
