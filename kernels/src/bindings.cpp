@@ -124,6 +124,11 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) 
   if (w4a16 && M <= 8) c.nt = 1;
   else if (M <= 16) c.nt = 2;
   else if (M <= 32) c.nt = 4;
+  // 48-token groups where they hold the batch (W4A4/W8A8; the W4A16 GEMV has no such instance):
+  // at 41 tokens on the H200 they beat the 64-token groups in all 128 (kind, wr, split) pairs
+  // swept, by 1-40%, median 13% (results/bench/sweep-m41-h200-2026-12-19.json): 7 of 48 token
+  // rows are padding instead of 23 of 64, and a third ring stage fits the two-CTA budget
+  else if (M <= 48 && !w4a16) c.nt = 6;
   else c.nt = 8;
   if (w4a16) c.wr = c.nt <= 2 ? 1 : (c.nt == 4 ? 2 : 4);
   else if (wbits == 4) c.wr = (N >= 4608 && c.nt <= 4) || (K >= 6144 && c.nt == 2) || K >= 16384 ? 4 : 2;
@@ -133,7 +138,7 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) 
   const int64_t tiles = ((N + bm - 1) / bm) * ((M + c.nt * 8 - 1) / (c.nt * 8));
   const int64_t kc = (K + 127) / 128;
   int64_t split = 1;
-  if (K >= 4096 || (c.nt == 8 && tiles < 96)) {
+  if (K >= 4096 || (c.nt >= 6 && tiles < 96)) {
     split = (2 * static_cast<int64_t>(sms)) / std::max<int64_t>(tiles, 1);
     split = std::min<int64_t>({split, K >= 16384 ? 8 : 4, std::max<int64_t>(kc / ks, 1)});
   }
@@ -196,6 +201,7 @@ fqk::SkinnyCfg resident_cfg(fqk::SkinnyCfg c, int64_t kind, int64_t p0, int64_t 
   c.wr = 2;
   c.stages = kind == 8 ? 1 : 0;
   if (p0 > 0) c.nt = static_cast<int>(p0);
+  else if (c.nt == 6) c.nt = 8;  // the resident kernel has no 48-token groups
   if (p1 > 0) c.wr = static_cast<int>(p1);
   c.split = static_cast<int>(p2);
   return c;
