@@ -670,3 +670,21 @@ def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(
         assert torch.equal(a, b)
     fq_names = [n for n in names if "fqk::" in n]  # not "..._fused_relu_w4a16_linear_..." (a float kernel)
     assert len(fq_names) == 1, fq_names
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+def test_auto_small_m_token_groups(rng, bits, heuristic_dispatch):
+    """The automatic small-M choice at 33-48 tokens runs the 48-token groups (nt = 6 in the
+    kernel's template arguments), above 48 the 64-token ones, and both give the reference's bits
+    (docs/kernels.md, Dispatch). N = 1536 keeps both token counts on the small-M kernel (INT8
+    with K >= 12 288: shorter INT8 rows go to wgmma from 33 tokens)."""
+    import re
+    k, n = (1536, 1536) if bits == 4 else (12288, 1536)
+    op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
+    for m, nt in ((41, 6), (48, 6), (49, 8)):
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+        y, names = _kernel_names(lambda: op(*(t.to(DEV) for t in (a, delta, wq, s, b)), out_dtype=torch.float32))
+        _check_linear(y, a, delta, w, s, b, torch.float32)
+        groups = [int(g.group(1)) for g in (re.search(r"skinny_kernel<[^,<>]+, [^,<>]+, (\d+), \d+", nm)
+                                            for nm in names) if g]
+        assert groups == [nt], (m, names)  # the template's NT: tokens per CTA / 8
