@@ -267,7 +267,7 @@ def test_policy_bench_compiled_arm_records_first_call(tmp_path):
     assert "error" not in r and "components_error" not in r, r
     assert r["compile_mode"] == "default" and r["compile_backend"] == "eager"
     assert r["first_call_s"] * 1e3 > 3 * r["median_ms"]
-    # the compilation phases of this arm: Dynamo's tracing among them, none longer than the call
+    # the compilation phases of this arm, Dynamo's among them, none longer than the first call
     phases = r["compile_phase_s"]
     assert phases and any("compile" in k for k in phases), phases
     assert all(0 < t <= r["first_call_s"] for t in phases.values()), (phases, r["first_call_s"])
