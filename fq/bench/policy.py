@@ -12,9 +12,10 @@ correctness gate: their kernel path against the fq reference path on one observa
 
 Per arm it also records ``build_s`` (load + quantize), ``first_call_s`` (the first call, with
 compilation and CUDA-graph capture; ``compile_phase_s`` says which compilation phases took it)
-and, after the timed iterations, a short profiling pass: ``components`` times every compile target the adapter names (compiled or not) per
-observation-to-action call, and on CUDA ``kernels`` sums one call's kernel time by category
-(fq kernels, float GEMM, attention, other) with the fq prologue launch count.
+and, after the timed iterations, a short profiling pass: ``components`` times every compile
+target the adapter names (compiled or not) per observation-to-action call, and on CUDA
+``kernels`` sums one call's kernel time by category (fq kernels, float GEMM, attention, other)
+with the fq prologue launch count.
 """
 from __future__ import annotations
 
