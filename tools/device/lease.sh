@@ -50,16 +50,14 @@ elif [[ "$parts" == *" smoke "* ]]; then  # the smoke run alone: a faulting kind
   OUT="$WORK" timeout 120 kernels/tools/device_session.sh smoke
   echo "smoke done at $(( $(date +%s) - t0 ))s"
 fi
+source tools/device/tuning.sh
 table="$WORK/tuning.json"
 if [[ -n "${TABLE:-}" && -s "$TABLE" ]]; then
   cp "$TABLE" "$table"
 elif [[ ! -s "$table" && -s "$WORK/gpu.txt" ]]; then
   # the table shipped for this GPU (fq/kernel_tuning/, its "device" field): the sweeps merge into
   # it, so the policies, which then run with this one table, keep its entries
-  shipped=$(python3 -c 'import glob, json, sys
-name = [l.split(",")[0].strip() for l in open(sys.argv[1]) if l.strip() and not l.startswith("name")][0]
-print(next((f for f in sorted(glob.glob("fq/kernel_tuning/*.json")) if json.load(open(f)).get("device") == name), ""))' \
-    "$WORK/gpu.txt" 2>/dev/null)
+  shipped=$(shipped_table "$WORK/gpu.txt" fq/kernel_tuning)
   [[ -n "$shipped" ]] && cp "$shipped" "$table" && echo "sweeps merge into $shipped"
 fi
 # What the policy part needs, from the two arms' build, compile and first calls plus the timed ones
@@ -98,7 +96,6 @@ fi
 echo "sweeps done at $(( $(date +%s) - t0 ))s"
 # the swept table where the extension accepts it (a refused one would fail every later part)
 [[ -s "$table" ]] && export FQ_KERNEL_TUNING="$table"
-source tools/device/tuning.sh
 accept_tuning "$WORK/tuning-load.log"
 if [[ "$parts" == *" bench "* && $(left) -ge 60 ]]; then
   timeout $(( $(left) - 10 )) python3 -m fq.bench kernels --out "$WORK" --skip-kinds "$(cat "$WORK/skip_kinds" 2>/dev/null)" \

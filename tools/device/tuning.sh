@@ -21,3 +21,12 @@ accept_tuning() {
     export FQ_KERNEL_TUNING=off
   fi
 }
+
+# shipped_table GPU_TXT DIR: the table in DIR whose "device" is the GPU named in GPU_TXT (the
+# nvidia-smi csv device_session.sh writes: a header, then name, ...), or nothing
+shipped_table() {
+  python3 -c 'import glob, json, os, sys
+rows = [l.split(",")[0].strip() for l in open(sys.argv[1]) if l.strip() and not l.startswith("name")]
+tables = sorted(glob.glob(os.path.join(sys.argv[2], "*.json")))
+print(next((f for f in tables if rows and json.load(open(f)).get("device") == rows[0]), ""))' "$1" "$2" 2>/dev/null
+}
