@@ -5,6 +5,7 @@ import os
 import shutil
 import stat
 import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -176,8 +177,9 @@ def test_shipped_table_is_the_one_made_on_the_gpu_present(tmp_path):
     def shipped(gpu_line):
         gpu = tmp_path / "gpu.txt"
         gpu.write_text("name, compute_cap, driver_version\n" + gpu_line)
+        env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}  # torch's python
         r = subprocess.run(["bash", "-c", f'source tools/device/tuning.sh; shipped_table "{gpu}" "{tables}"'],
-                           cwd=ROOT, capture_output=True, text=True, timeout=60)
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
         assert r.returncode == 0, r.stderr
         return r.stdout.strip()
 

@@ -22,11 +22,18 @@ accept_tuning() {
   fi
 }
 
-# shipped_table GPU_TXT DIR: the table in DIR whose "device" is the GPU named in GPU_TXT (the
-# nvidia-smi csv device_session.sh writes: a header, then name, ...), or nothing
+# shipped_table GPU_TXT DIR: the table collect_lease.py --ship-table files for the GPU that
+# GPU_TXT names (a lease's gpu.txt), DIR/<device slug>.json, if it exists and holds that device's
+# entries; else nothing
 shipped_table() {
-  python3 -c 'import glob, json, os, sys
-rows = [l.split(",")[0].strip() for l in open(sys.argv[1]) if l.strip() and not l.startswith("name")]
-tables = sorted(glob.glob(os.path.join(sys.argv[2], "*.json")))
-print(next((f for f in tables if rows and json.load(open(f)).get("device") == rows[0]), ""))' "$1" "$2" 2>/dev/null
+  python3 -c 'import sys
+from pathlib import Path
+sys.path.insert(0, "tools/device")
+try:
+    from collect_lease import device_name, device_slug, read_tuning
+    dev = device_name(Path(sys.argv[1]).parent)
+    table = Path(sys.argv[2]) / f"{device_slug(dev)}.json"
+    print(table if table.is_file() and read_tuning(table)[0] == dev else "")
+except Exception:  # no gpu.txt line, no table, or one that does not read: start empty
+    print("")' "$1" "$2" 2>/dev/null
 }
