@@ -148,13 +148,29 @@ fqk::SkinnyCfg skinny_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) 
 
 // The wgmma tile: one 64 x 64 warpgroup tile at M <= 64; above, the fewest tile-waves weighted
 // by a per-tile efficiency measured on the H100 (INT4 favours two consumer warpgroups along M,
-// which share the unpacked weight tile).
-fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int sms, int wbits) {
+// which share the unpacked weight tile), or split-K where the output is too small for the machine.
+fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
   if (M <= 64) {
     // One 64 x 64 tile per CTA, unsplit. Split-K across CTAs (linear_cfg's p3) exists for
-    // narrow outputs but has not yet run on a GPU, so the automatic path does not take it; the
-    // candidate rule once it has been swept: split = clamp(sms / tiles, 1, min(8, K chunks / 2)).
+    // narrow outputs; the 41-token sweep on the H200 did not bear out a rule (docs/kernels.md).
     return {1, 1, 64};
+  }
+  // Split-K over 64 x 128 tiles where they fill at most half a wave and K is long enough that each
+  // CTA keeps two or more 128-channel chunks, the split being the CTAs per tile that fit one wave
+  // (at most 4). From the H200 sweeps at 167, 256, 712 and 1024 tokens of 2026-12-20
+  // (results/bench/sweep-main-h200-2026-12-20.json, sweep-m167-...): INT4 6144 x 2048 at 256 tokens
+  // 27.7 -> 18.1 us (split 2), pi0.5's 4096 x 1024 18.7 -> 10.8 us (split 4), 16384 x 2048 68.1 ->
+  // 38.9 us; INT8 gains from K = 4096 only (its 2048 x 2048 goes 6.6 -> 8.0 us split) and less
+  // (12.8 -> 11.3 us); at a wave or more of tiles (N = 4096 at 256 tokens) every split was slower.
+  const int64_t tiles64 = ((M + 63) / 64) * ((N + 127) / 128);
+  const int64_t kc = (K + 127) / 128;
+  if (2 * tiles64 <= sms && K >= (wbits == 4 ? 2048 : 4096)) {
+    const int64_t split = std::min<int64_t>({sms / std::max<int64_t>(tiles64, 1), 4, kc / 2});
+    if (split >= 2) {
+      fqk::WgmmaCfg c{1, 2, 64};
+      c.split = static_cast<int>(split);
+      return c;
+    }
   }
   struct Cand { int wgm, wgn, bn, per_sm; double eff8, eff4; };
   const Cand cands[] = {{2, 1, 256, 1, 1.0, 1.0}, {1, 2, 128, 1, 0.95, 0.4}, {2, 1, 128, 1, 0.85, 0.8},
@@ -420,7 +436,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
   };
   if (kind == 0) {
     if (auto_takes_wgmma(M, N, Kp, wb) && wgmma_ok(codes)) {
-      wgmma(wgmma_auto(M, N, sms, wb));
+      wgmma(wgmma_auto(M, N, Kp, sms, wb));
     } else {
       skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
     }
@@ -439,7 +455,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
   } else if (kind == 3 || kind == 4 || kind == 7) {
     TORCH_CHECK(wgmma_ok(codes), name, ": the wgmma kernel needs an sm_90 device and an sm_90 build");
-    fqk::WgmmaCfg c = wgmma_auto(M, N, sms, wb);
+    fqk::WgmmaCfg c = wgmma_auto(M, N, Kp, sms, wb);
     if (p0 > 0) c.wgm = static_cast<int>(p0);
     if (p1 > 0) c.wgn = static_cast<int>(p1);
     if (p2 > 0) c.bn = static_cast<int>(p2);

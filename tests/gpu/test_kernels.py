@@ -672,6 +672,44 @@ def test_fused_weight_only_site_matches_per_consumer_kernels_eager_and_compiled(
     assert len(fq_names) == 1, fq_names
 
 
+def _kernel_grids(fn, tmp_path):
+    """fn's output and the (name, grid) of each CUDA kernel it launched, from the profiler's trace."""
+    import json
+    from torch.profiler import ProfilerActivity, profile
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        out = fn()
+        torch.cuda.synchronize()
+    path = tmp_path / "trace.json"
+    prof.export_chrome_trace(str(path))
+    events = json.loads(path.read_text())["traceEvents"]
+    return out, [(e["name"], tuple(e["args"]["grid"])) for e in events
+                 if e.get("cat") == "kernel" and "grid" in e.get("args", {})]
+
+
+@pytest.mark.parametrize("bits,m,k,n,split", [
+    (4, 256, 6144, 2048, 2),   # 64 tiles of 64 x 128: two CTAs per tile
+    (4, 256, 4096, 1024, 4),   # 32 tiles: four
+    (4, 167, 2048, 2048, 2),
+    (4, 256, 2048, 4096, 1),   # 128 tiles, about one wave: unsplit
+    (8, 256, 6144, 2048, 2),
+    (8, 256, 2048, 2048, 1),   # INT8 splits from K = 4096 only
+])
+def test_auto_wgmma_split_k(rng, bits, m, k, n, split, heuristic_dispatch, tmp_path):
+    """Above 64 tokens the automatic choice splits K across CTAs (the wgmma grid's z) where the
+    64 x 128 output tiles fill at most half the machine and K is long enough (docs/kernels.md,
+    Dispatch); every split gives the reference's bits."""
+    if torch.cuda.get_device_properties(DEV).multi_processor_count != 132:
+        pytest.skip("the expected splits are those of a 132-SM device")
+    op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
+    a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
+    y, grids = _kernel_grids(lambda: op(*(t.to(DEV) for t in (a, delta, wq, s, b)), out_dtype=torch.float32),
+                             tmp_path)
+    _check_linear(y, a, delta, w, s, b, torch.float32)
+    wg = [g for nm, g in grids if "wgmma" in nm]
+    assert len(wg) == 1 and wg[0][2] == split, grids
+
+
 @pytest.mark.parametrize("bits", [4, 8])
 def test_auto_small_m_token_groups(rng, bits, heuristic_dispatch):
     """The automatic small-M choice at 33-48 tokens runs the 48-token groups (nt = 6 in the
