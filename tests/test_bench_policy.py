@@ -258,10 +258,19 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
 def test_policy_bench_compiled_arm_records_first_call(tmp_path):
     """A compiled arm (dynamo, eager backend): the first call carries the tracing, seconds against
     milliseconds per timed call; the shims wrap the compiled targets and see every step."""
-    from fq.bench.policy import run
+    import platform
+    from fq.bench.policy import compile_cache_file, run, table
     before = torch.get_float32_matmul_precision()
+    # a compile cache that is not one: reported, and the arm compiles from nothing
+    bad = compile_cache_file(tmp_path, "pi05", platform.processor() or "cpu")
+    bad.write_bytes(b"garbage")
     res = run("pi05", ["compiled_bf16"], size="tiny", device="cpu", warmup=2, iterations=3, out_dir=None,
-              compile_mode="default", compile_backend="eager", profile_calls=2, fp32_matmul="medium")
+              compile_mode="default", compile_backend="eager", profile_calls=2, fp32_matmul="medium",
+              compile_cache=tmp_path, compile_cache_out=tmp_path / "out")
+    cc = res["compile_cache"]
+    assert cc["file"] == bad.name and cc["loaded"] is None and bad.name in cc["load_error"], cc
+    assert cc["written"] is None  # Dynamo alone (the eager backend) leaves no Inductor artifact to save
+    assert "compile cache " + bad.name + ": not used" in table(res)
     assert res["float32_matmul_precision"] == "medium" and torch.get_float32_matmul_precision() == before
     r = res["arms"]["compiled_bf16"]
     assert "error" not in r and "components_error" not in r, r
@@ -532,3 +541,52 @@ def test_stock_forwards_map_the_targets_back_and_keep_lerobots_backbone(tmp_path
     assert "error" not in r, r
     assert "lerobot's forward" in r["prepared"] and r["compile_stats"]["graph_breaks"] > 0
     assert res["engine_forwards"] is False and "stock_forwards" in res["written"]
+
+
+_CACHE_PROBE = """
+import sys, torch
+from pathlib import Path
+from torch._dynamo.utils import counters
+from fq.bench.policy import load_compile_cache, save_compile_cache
+mode, path = sys.argv[1], Path(sys.argv[2])
+if mode == "load":
+    print("loaded", load_compile_cache(path)["loaded"])
+f = torch.compile(lambda x, w: (x @ w).t(), backend="inductor")  # an extern matmul: no C++ to build
+x, w = torch.randn(8, 16, generator=torch.Generator().manual_seed(1)), torch.randn(16, 4)
+torch.testing.assert_close(f(x, w), (x @ w).t())
+print("hits", counters["inductor"]["fxgraph_cache_hit"], "misses", counters["inductor"]["fxgraph_cache_miss"])
+if mode == "save":
+    print("saved", save_compile_cache(path))
+"""
+
+
+def _cache_probe(mode, path, cache_dir):
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache_dir), "TORCHINDUCTOR_FX_GRAPH_CACHE": "1"}
+    out = subprocess.run([sys.executable, "-c", _CACHE_PROBE, mode, str(path)], env=env, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+@pytest.mark.slow
+def test_compile_cache_round_trip_in_fresh_processes(tmp_path):
+    """A compile cache saved by one process (fq.bench policy --compile-cache) makes a fresh one,
+    with an empty Inductor cache folder of its own, hit Inductor's compiled graph instead of
+    compiling it; a file that is not a cache is refused with its name."""
+    from fq.bench.policy import compile_cache_file, load_compile_cache
+    path = compile_cache_file(tmp_path, "groot_n17", "NVIDIA H200")
+    assert path.name == "compile-groot_n17-h200.bin"
+    first = _cache_probe("save", path, tmp_path / "inductor-a")
+    assert "hits 0 misses 1" in first, first
+    assert path.exists() and "'inductor': 1" in first, first
+    assert not path.with_name(path.name + ".tmp").exists()
+    second = _cache_probe("load", path, tmp_path / "inductor-b")
+    assert "'inductor': 1" in second.splitlines()[0], second
+    assert "hits 1 misses 0" in second, second
+    bad = tmp_path / "compile-pi05-h200.bin"
+    bad.write_bytes(b"not a cache")
+    with pytest.raises(ValueError, match="compile-pi05-h200.bin"):
+        load_compile_cache(bad)

@@ -90,6 +90,22 @@ def test_a_second_lease_gets_lettered_names_and_merges_into_the_shipped_table(tm
     assert [m["commit"] for m in doc["measured"]] == ["c1", "c2"]
 
 
+def test_compile_caches_beside_the_archive_go_to_the_next_lease_s_carry(tmp_path):
+    """compile-<policy>-<device>.bin files that came back beside lease.tgz are copied to the cache
+    folder (.lease_in/ by default), replacing an older one, and filed nowhere under results."""
+    out, caches = tmp_path / "bench", tmp_path / "lease_in"
+    tgz = _lease(tmp_path)
+    (tmp_path / "compile-groot_n17-h100.bin").write_bytes(b"new")
+    caches.mkdir()
+    (caches / "compile-groot_n17-h100.bin").write_bytes(b"old")
+    (caches / "compile-pi05-h100.bin").write_bytes(b"kept")
+    filed = cl.collect(tgz, "c", "2026-12-18", out, False, tmp_path / "t", cache_dir=caches)
+    assert caches / "compile-groot_n17-h100.bin" in filed
+    assert (caches / "compile-groot_n17-h100.bin").read_bytes() == b"new"
+    assert (caches / "compile-pi05-h100.bin").read_bytes() == b"kept"
+    assert not list(out.glob("compile-*"))
+
+
 def test_a_table_made_on_another_device_is_refused(tmp_path):
     with pytest.raises(ValueError, match="made on 'NVIDIA H200'"):
         cl.collect(_lease(tmp_path, table_device="NVIDIA H200"), "c", "2026-12-18", tmp_path / "b", False,

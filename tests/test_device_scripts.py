@@ -116,7 +116,8 @@ def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
 # token count, "59 50", instead of two, "30 50 41").
 LEASE_STAND_INS = {
     "tune_dispatch.sh": 'echo "$PART_S $MS" >> "$OUT/sweeps"\n',
-    "policy_bench.sh": 'mkdir -p "$OUT"; echo "$BUDGET_S $*" > "$OUT/policy-ran"\n',
+    "policy_bench.sh": 'mkdir -p "$OUT"; echo "$BUDGET_S $*" > "$OUT/policy-ran"; '
+                       'echo "${COMPILE_CACHE_OUT:-}" > "$OUT/cache-out"\n',
 }
 
 
@@ -151,9 +152,11 @@ def test_a_short_lease_keeps_the_policies_their_time(tmp_path):
     stdout, sweeps, policy = _lease(tmp_path / "a", 300, PARTS="sweep policy", POLICIES="pi05")
     assert sweeps == ["33 50", "40 w4a16"]
     assert policy[1:] == ["pi05"] and 285 <= int(policy[0]) <= 290
-    # GR00T N1.7 keeps 380 s, more than the lease: no sweep, and the policy gets the whole lease
+    # its compile cache comes back beside lease.tgz, not inside it
+    assert (tmp_path / "a" / "work" / "policy" / "cache-out").read_text().strip() == str(tmp_path / "a" / "out")
+    # GR00T N1.7 keeps 520 s, more than the lease: no sweep, and the policy gets the whole lease
     stdout, sweeps, policy = _lease(tmp_path / "b", 300, PARTS="sweep policy", POLICIES="groot_n17")
-    assert sweeps == [] and "sweep skipped" in stdout and "380s kept for the policies" in stdout
+    assert sweeps == [] and "sweep skipped" in stdout and "520s kept for the policies" in stdout
     assert policy[1:] == ["groot_n17"] and 285 <= int(policy[0]) <= 290
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import gc
 import contextlib
+import gzip
 import datetime as _dt
 import json
 import platform
@@ -142,6 +143,52 @@ def compile_phase_seconds(mark: dict[str, int], top: int = 8) -> dict[str, float
     from torch._dynamo.utils import compilation_time_metrics
     spent = {k: float(sum(v[mark.get(k, 0):])) for k, v in compilation_time_metrics.items()}
     return {k: round(t, 3) for k, t in sorted(spent.items(), key=lambda kv: -kv[1])[:top] if t > 0}
+
+
+def compile_cache_file(directory: Path, policy: str, device_name: str) -> Path:
+    """``<directory>/compile-<policy>-<device>.bin``: one portable compile cache per policy and GPU
+    (Inductor's cache keys hold the GPU's name, torch's and Triton's versions: another GPU's or
+    another torch's file would only miss)."""
+    from .kernels import device_slug
+    return Path(directory) / f"compile-{policy}-{device_slug(device_name)}.bin"
+
+
+def _artifact_counts(info) -> dict[str, int]:
+    return {kind: len(keys) for kind, keys in sorted(info.artifacts.items()) if keys}
+
+
+def load_compile_cache(path: Path) -> dict:
+    """Installs the compile artifacts :func:`save_compile_cache` wrote to ``path`` into this
+    process's caches (``torch.compiler.load_cache_artifacts``: Inductor's compiled graphs with
+    their Triton kernels, AOTAutograd's graphs, autotuning results), so that a later
+    torch.compile of the same graphs with the same software on the same GPU skips that work
+    (Dynamo's tracing still runs). Returns the file's name and what it installed, by kind; raises
+    ValueError naming the file when it is not a cache this torch can read."""
+    try:
+        data = gzip.decompress(path.read_bytes())
+        info = torch.compiler.load_cache_artifacts(data)
+    except (OSError, EOFError, gzip.BadGzipFile) as e:
+        raise ValueError(f"{path}: not a readable compile cache ({type(e).__name__}: {e})") from e
+    if info is None:
+        raise ValueError(f"{path}: torch {torch.__version__} could not read the compile artifacts in it")
+    return {"file": path.name, "loaded": _artifact_counts(info)}
+
+
+def save_compile_cache(path: Path) -> dict | None:
+    """Writes every compile artifact this process has made or reused so far
+    (``torch.compiler.save_cache_artifacts``, gzip) to ``path``, through a temporary name so a
+    run cut short leaves the previous file whole; None (and nothing written) when there is none.
+    Returns the file's name, its bytes and what it holds, by kind."""
+    saved = torch.compiler.save_cache_artifacts()
+    if saved is None:
+        return None
+    data, info = saved
+    blob = gzip.compress(data, compresslevel=6)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(blob)
+    tmp.replace(path)
+    return {"file": path.name, "bytes": len(blob), "saved": _artifact_counts(info)}
 
 
 def latency_targets(adapter, scope: str = "components", engine_forwards: bool = True) -> tuple:
@@ -461,7 +508,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         warmup: int | None = None, iterations: int | None = None, calib_obs: int = 2, out_dir: Path | None = None,
         compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
         fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None,
-        guards: str = "all", engine_forwards: bool = True) -> dict:
+        guards: str = "all", engine_forwards: bool = True, compile_cache: Path | None = None,
+        compile_cache_out: Path | None = None) -> dict:
     """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
@@ -472,7 +520,12 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     also writes its Chrome trace there (``trace-<policy>-<arm>.json.gz``). ``guards``: see
     :func:`compile_model` (the same for every compiled arm). ``engine_forwards=False``: lerobot's
     own forwards where the adapter has an engine-style one (GR00T's backbone layout forward), in
-    every arm: the A/B of those forwards."""
+    every arm: the A/B of those forwards. ``compile_cache``: a folder holding this policy's
+    portable compile cache for this GPU (:func:`compile_cache_file`), installed before the first
+    arm when present; after each compiled arm the process's artifacts are written to the same
+    name in ``compile_cache_out`` (default: ``compile_cache``), so the next run's first calls skip
+    Inductor's work. A cache that cannot be read is reported under ``compile_cache`` and printed,
+    and the arms compile from nothing; it changes first calls only, never a timed one."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import SiteWeightOnly, fuse_site_gemms, kernel_reference_agreement, set_backend
@@ -497,6 +550,17 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     result["guards"] = guards
     result["engine_forwards"] = engine_forwards
     result["compile_targets"] = [target_name(p, m) for p, m in targets]
+    cache_out = None
+    if compile_cache is not None:
+        cache_in = compile_cache_file(compile_cache, policy, result["device"])
+        cache_out = compile_cache_file(compile_cache_out or compile_cache, policy, result["device"])
+        result["compile_cache"] = {"file": cache_in.name, "loaded": None}
+        if cache_in.exists():
+            try:
+                result["compile_cache"] = load_compile_cache(cache_in)
+            except ValueError as e:
+                result["compile_cache"]["load_error"] = str(e)
+                print(f"compile cache not used: {e}", flush=True)
     for arm in arms:
         if arm not in ARMS:
             raise ValueError(f"unknown arm '{arm}'; arms: {', '.join(ARMS)}")
@@ -569,6 +633,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
             if compiled:  # everything the warm-up and timed calls compiled (before any profiling pass)
                 rec["compile_stats"] = compile_stats()
                 rec["compile_phase_s"] = compile_phase_seconds(time_mark)
+                if cache_out is not None:  # after every compiled arm: a later arm's time-out keeps this one's
+                    result["compile_cache"]["written"] = save_compile_cache(cache_out)
             if dev.type == "cuda":
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
@@ -654,6 +720,13 @@ def table(result: dict) -> str:
             lines.append(f"{a}: {cs['cudagraph_skips']} compiled graph(s) skipped CUDA-graph capture, "
                          f"{cs['cudagraph_partitions']} capture partition(s), "
                          f"{cs.get('cudagraph_non_static_inputs', 0)} non-static input(s) of the recorded graphs")
+    cc = result.get("compile_cache")
+    if cc:
+        w = cc.get("written")
+        lines.append(f"compile cache {cc['file']}: "
+                     + (f"not used ({cc['load_error']})" if "load_error" in cc else
+                        f"installed {cc['loaded']}" if cc.get("loaded") else "none to install")
+                     + (f"; written, {w['bytes'] / 1e6:.1f} MB {w['saved']}" if w else ""))
     if "compilation_share_of_reduction" in result:
         lines.append(f"compilation explains {result['compilation_share_of_reduction']:.0%} of the eager-to-W4A4 reduction")
     lines += component_table(result)
@@ -747,9 +820,15 @@ def main(argv=None) -> int:
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
     p.add_argument("--trace-dir", default="", help="write each arm's profiled call as a Chrome trace (gzip) here")
+    p.add_argument("--compile-cache", default="",
+                   help="folder of portable compile caches (compile-<policy>-<device>.bin): installed before the "
+                        "first arm, rewritten after each compiled arm (first calls only; no timed call changes)")
+    p.add_argument("--compile-cache-out", default="", help="write the compile cache here instead (default: --compile-cache)")
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
         fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope, guards=a.guards,
-        engine_forwards=not a.stock_forwards, profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None)
+        engine_forwards=not a.stock_forwards, profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None,
+        compile_cache=Path(a.compile_cache) if a.compile_cache else None,
+        compile_cache_out=Path(a.compile_cache_out) if a.compile_cache_out else None)
     return 0

@@ -12,8 +12,10 @@ policy logs and the Chrome traces of the profiled calls get device and date
 (trace-<policy>-<arm>-<device>-<date>.json.gz). A name already taken gets a letter (b, c, ...), so
 nothing recorded before is overwritten. --ship-table also installs the table as
 fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a table
-already shipped for the same device (later entries replace earlier ones of the same shape). Prints
-what it filed; a JSON that does not name the commit gets it added under "commit".
+already shipped for the same device (later entries replace earlier ones of the same shape). The
+policies' compile caches that came back beside the archive (compile-<policy>-<device>.bin) are
+copied to .lease_in/, which the next lease carries. Prints what it filed; a JSON that does not name
+the commit gets it added under "commit".
 """
 from __future__ import annotations
 
@@ -66,8 +68,15 @@ def _with_commit(src: Path, dest: Path, commit: str) -> None:
 
 
 def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = False,
-            tuning_dir: Path = TUNING_DIR) -> list[Path]:
+            tuning_dir: Path = TUNING_DIR, cache_dir: Path = ROOT / ".lease_in") -> list[Path]:
     filed = []
+    # the policies' compile caches (fq.bench policy --compile-cache) come back beside the archive,
+    # not in it: not results, but what the next lease carries (lease.sh: carry ".lease_in"), the
+    # newest replacing the one before
+    for c in sorted(tgz.parent.glob("compile-*.bin")):
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(c, cache_dir / c.name)
+        filed.append(cache_dir / c.name)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         with tarfile.open(tgz) as tf:

@@ -20,6 +20,9 @@
 # PARTS (default "tests sweep policy guards layout") picks the parts, SWEEP_MS (default "50 41") the token counts
 # swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to
 # start from (the sweep merges into a copy of it).
+# The policies' compile caches: carry ".lease_in" (collect_lease.py puts them there) and each policy's
+# first calls skip Inductor's work; the caches the policy part writes come back as $OUT/compile-*.bin,
+# beside lease.tgz and not in it (files of at most 16 MB come back).
 # Everything is written under $WORK (default /tmp/fq_lease) and packed into $OUT/lease.tgz every
 # 10 s, so a call cut short still brings back what it measured. Back on the workstation,
 # tools/device/collect_lease.py lease.tgz --commit <hash> [--ship-table] files it under results/bench.
@@ -29,6 +32,7 @@ budget="${1:-560}"
 OUT="${OUT:-/tmp/fq_out}"
 WORK="${WORK:-/tmp/fq_lease}"
 mkdir -p "$OUT" "$WORK"
+lease_out="$OUT"  # what comes back beside lease.tgz (the parts below run with their own OUT)
 t0=$(date +%s)
 left() { echo $(( budget - ($(date +%s) - t0) )); }
 # each packer its own temporary name (a periodic tar still running when the exit trap packs must
@@ -61,11 +65,12 @@ elif [[ ! -s "$table" && -s "$WORK/gpu.txt" ]]; then
   [[ -n "$shipped" ]] && cp "$shipped" "$table" && echo "sweeps merge into $shipped"
 fi
 # What the policy part needs, from the two arms' build, compile and first calls plus the timed ones
-# on the H100 on 2026-12-14 (results/bench/policy-*-h100-2026-12-14*.json): pi0.5 about 200 s,
-# GR00T N1.7 about 380 s (its compiled first calls took 112 s and 142 s).
+# on the H100 on 2026-12-14 (results/bench/policy-*-h100-2026-12-14*.json): pi0.5 about 200 s; GR00T
+# N1.7 from cold caches on the H200 on 2026-12-20 more than 520 s (first compiled calls 207 s and
+# 200 s: a 530 s budget ran out inside the second), 330 s with the first arm's caches warm.
 policy_need() {
   local p s=0
-  for p in $policies; do case "$p" in groot_n17) s=$(( s + 380 ));; *) s=$(( s + 200 ));; esac; done
+  for p in $policies; do case "$p" in groot_n17) s=$(( s + 520 ));; *) s=$(( s + 200 ));; esac; done
   echo "$s"
 }
 reserve=0
@@ -104,7 +109,7 @@ if [[ "$parts" == *" bench "* && $(left) -ge 60 ]]; then
 fi
 if [[ "$parts" == *" policy "* && $(left) -ge 120 ]]; then
   OUT="$WORK/policy" ARMS="${ARMS:-compiled_bf16,fq_w4a4}" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
-    tools/device/policy_bench.sh $policies
+    COMPILE_CACHE_OUT="$lease_out" tools/device/policy_bench.sh $policies
 fi
 # 5. (PARTS with "guards", default) pi0.5's two arms again with Dynamo's tensor guards only: how much
 #    of the fq arm's time between and inside the compiled targets is the per-call re-check of the
@@ -112,7 +117,7 @@ fi
 #    lease of 540 s; a second call on a warm machine: PARTS="guards" or PARTS="policy guards")
 if [[ "$parts" == *" guards "* && $(left) -ge 150 ]]; then
   OUT="$WORK/policy-guards" ARMS="compiled_bf16,fq_w4a4" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
-    EXTRA="--guards tensors" tools/device/policy_bench.sh pi05
+    COMPILE_CACHE_OUT=/tmp/fq_cache_extra EXTRA="--guards tensors" tools/device/policy_bench.sh pi05
 fi
 # 6. (PARTS with "layout", default) the layout forward of GR00T's backbone against lerobot's on CUDA,
 #    and compiled as one CUDA-graphed graph (the CPU twin runs in CI); with the time left only
@@ -124,6 +129,6 @@ fi
 # 7. (PARTS with "stock") the A/B of the layout forward: compiled BF16 GR00T with lerobot's forward
 if [[ "$parts" == *" stock "* && $(left) -ge 150 ]]; then
   OUT="$WORK/policy-stock" ARMS="${STOCK_ARMS:-compiled_bf16}" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
-    EXTRA="--stock-forwards" tools/device/policy_bench.sh groot_n17
+    COMPILE_CACHE_OUT=/tmp/fq_cache_extra EXTRA="--stock-forwards" tools/device/policy_bench.sh groot_n17
 fi
 echo "lease done at $(( $(date +%s) - t0 ))s"

@@ -4,6 +4,9 @@
 # Builds the kernels if needed, then runs the whole-policy latency protocol (python -m fq.bench
 # policy, all five arms) for each policy; the JSON (rewritten after every arm) and logs go to $OUT.
 # ARMS, BUDGET_S (seconds for all policies, default 540), EXTRA (more bench flags) and SHAPES may be set.
+# Compile caches: each policy's compile-<policy>-<device>.bin in COMPILE_CACHE_IN (default .lease_in,
+# carried from the workstation) is installed before its first arm, and the process's artifacts are
+# written to COMPILE_CACHE_OUT (default $OUT) after each compiled arm (fq.bench policy --compile-cache).
 # Each arm's profiled call is also written as a Chrome trace, $OUT/trace-<policy>-<arm>.json.gz.
 # Then, with the time left, the fq arms' GEMM launches are timed shape by shape (python -m fq.bench
 # kernels --policy-shapes).
@@ -34,7 +37,8 @@ policies=("$@")
 for pol in "${policies[@]}"; do
   left=$(( BUDGET_S - ($(date +%s) - t0) ))
   [[ $left -lt 60 ]] && { echo "skipping $pol: ${left}s left"; continue; }
-  timeout "$left" python3 -m fq.bench policy --policy "$pol" --arms "$ARMS" --out "$OUT" --trace-dir "$OUT" ${EXTRA:-} \
+  timeout "$left" python3 -m fq.bench policy --policy "$pol" --arms "$ARMS" --out "$OUT" --trace-dir "$OUT" \
+    --compile-cache "${COMPILE_CACHE_IN:-.lease_in}" --compile-cache-out "${COMPILE_CACHE_OUT:-$OUT}" ${EXTRA:-} \
     >"$OUT/policy-$pol.log" 2>&1
   echo "$pol rc=$? at $(( $(date +%s) - t0 ))s"
   grep -v -i "warn\|flax\|^{" "$OUT/policy-$pol.log" | tail -30
