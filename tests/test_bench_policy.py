@@ -269,7 +269,11 @@ def test_policy_bench_compiled_arm_records_first_call(tmp_path):
               compile_cache=tmp_path, compile_cache_out=tmp_path / "out")
     cc = res["compile_cache"]
     assert cc["file"] == bad.name and cc["loaded"] is None and bad.name in cc["load_error"], cc
-    assert cc["written"] is None  # Dynamo alone (the eager backend) leaves no Inductor artifact to save
+    # what the process compiled is written to the out folder (nothing from this arm: Dynamo alone
+    # leaves no Inductor artifact; earlier tests' Inductor graphs in this process may be there),
+    # and the unreadable input stays as it was
+    assert (cc["written"] is None) == (not (tmp_path / "out" / bad.name).exists()), cc
+    assert bad.read_bytes() == b"garbage"
     assert "compile cache " + bad.name + ": not used" in table(res)
     assert res["float32_matmul_precision"] == "medium" and torch.get_float32_matmul_precision() == before
     r = res["arms"]["compiled_bf16"]
