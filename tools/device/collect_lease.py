@@ -70,13 +70,6 @@ def _with_commit(src: Path, dest: Path, commit: str) -> None:
 def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = False,
             tuning_dir: Path = TUNING_DIR, cache_dir: Path = ROOT / ".lease_in") -> list[Path]:
     filed = []
-    # the policies' compile caches (fq.bench policy --compile-cache) come back beside the archive,
-    # not in it: not results, but what the next lease carries (lease.sh: carry ".lease_in"), the
-    # newest replacing the one before
-    for c in sorted(tgz.parent.glob("compile-*.bin")):
-        cache_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(c, cache_dir / c.name)
-        filed.append(cache_dir / c.name)
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         with tarfile.open(tgz) as tf:
@@ -147,6 +140,13 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
         for log in ("bench.log", "smoke.log"):
             if (work / log).is_file():
                 put(work / log, f"{Path(log).stem}-{slug}-{date}.log")
+    # the policies' compile caches (fq.bench policy --compile-cache) come back beside the archive,
+    # not in it: not results, but what the next lease carries (lease.sh: carry ".lease_in"), the
+    # newest replacing the one before; copied last, so a lease refused above leaves none behind
+    for c in sorted(tgz.parent.glob("compile-*.bin")):
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(c, cache_dir / c.name)
+        filed.append(cache_dir / c.name)
     return filed
 
 
