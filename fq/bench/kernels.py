@@ -252,6 +252,29 @@ def wgmma_split_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
     return out
 
 
+RA_TILES = ((1, 1, 64), (1, 2, 64), (1, 1, 128), (1, 2, 128), (1, 1, 256), (1, 2, 256))  # kind 10: (1, wgn, tokens)
+
+
+def ra_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
+    """Configurations of the register-A wgmma kernel (kind 10, INT4 weights) from 33 tokens: its
+    token tiles (64, 128, 256 per CTA) up to the first that holds the batch, unsplit, and split-K
+    where the unsplit tiles fill less than one wave (as :func:`wgmma_split_cfgs`)."""
+    chunks = (K + 127) // 128
+    out = []
+    for p in RA_TILES:
+        _, wgn, bt = p
+        if bt >= M + 64:  # a larger token tile than the batch needs
+            continue
+        out.append((10, *p))
+        tiles = -(-M // bt) * -(-N // (64 * wgn))
+        if tiles >= sms:
+            continue
+        for split in (2, 3, 4, 6, 8):
+            if 2 * split <= chunks and tiles * split <= 2 * sms:
+                out.append((10, *p, split))
+    return out
+
+
 def run_sweep(shapes, ms, log=print, skip_kinds=()):
     """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
     ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run).
@@ -299,13 +322,15 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
                 cfgs += wgmma_split_cfgs(M, K, N, sms)
+            if M > 32 and cc == (9, 0):  # INT4 weights as wgmma's register operand
+                cfgs += ra_cfgs(M, K, N, sms)
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 ref = integer_linear(C, D, w4_first if bits == 4 else W8[0], s, b).to(torch.bfloat16)
                 cands = []
                 for kind, p0, p1, p2, *rest in cfgs:
-                    if kind == 7 and bits == 8:  # nothing to unpack: kind 3's kernel
+                    if kind in (7, 10) and bits == 8:  # nothing to unpack (7: kind 3's kernel); 10: INT4 only
                         continue
                     p3 = rest[0] if rest else 0
 

@@ -29,6 +29,8 @@
 #include <cuda.h>
 #include <cudaTypedefs.h>
 
+#include <type_traits>
+
 #include "api.h"
 #include "common.cuh"
 #include "wgmma_s8.cuh"
@@ -489,10 +491,238 @@ cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaS
   return r;
 }
 
+// ---------------------------------------------------------------------------------------------
+// Register-A variant for INT4 weights (kind 10): the operands swap sides. Weight rows are
+// wgmma's M side (64 per consumer warpgroup) and come from registers; tokens are its N side (BT
+// per CTA, 64 / 128 / 256) and come from shared memory as above (TMA, 128-byte swizzle, K-major).
+// Each consumer thread reads its A fragment for a 128-channel chunk straight from the packed
+// weight tile: per row and k32 step one 16-byte load holds the row's 32 channels, of which the
+// fragment takes channels 4t..4t+3 (register 0 / 1) and 16+4t..16+4t+3 (register 2 / 3), i.e.
+// bytes 2t, 2t+1 and 8+2t, 9+2t of the packed piece (two nibbles per byte, low nibble first);
+// one byte permute gathers them and unpack8_x16 spreads them to 16 * code per byte, in the
+// fragment's natural k order (so the activation tile is read as it lands). Nothing is written
+// back to shared memory, so there is no unpack ring, proxy fence or consumer barrier per stage:
+// the version-3 kernel's per-stage costs at medium M (docs/kernels.md). The accumulator is
+// (weight row, token), so the epilogue writes the transpose of the version-3 kernel's: the same
+// epi_int per element, the same bits.
+template <int WGN, int BT>
+struct RaTr {
+  static_assert(WGN == 1 || WGN == 2, "consumer warpgroups along the weight rows");
+  static_assert(BT == 64 || BT == 128 || BT == 256, "tokens per CTA");
+  static constexpr int NC = WGN;
+  static constexpr int NTH = 128 * (NC + 1);
+  static constexpr int CTH = 128 * NC;
+  static constexpr int BNT = 64 * WGN;                // weight rows per CTA
+  static constexpr int ACT_BYTES = BT * 128;          // one 128-channel chunk of BT tokens
+  static constexpr int W_BYTES = BNT * 64;            // packed INT4 rows of the chunk
+  static constexpr int STAGE = ACT_BYTES + W_BYTES;   // a multiple of 4096: slots stay 1024-aligned
+  static constexpr int BUDGET = 200 * 1024;
+  static constexpr int S0 = BUDGET / STAGE;
+  static constexpr int STAGES = S0 > 8 ? 8 : (S0 < 2 ? 2 : S0);
+  static constexpr int BAR_BYTES = 2 * STAGES * 8;    // full[STAGES], empty[STAGES]
+  static constexpr int SMEM = STAGES * STAGE + 1024 + BAR_BYTES;
+  static constexpr int ACC = BT / 2;
+};
+
+// This thread's A fragment registers {row g, row g + 8} x {k 4t.., k 16 + 4t..} of one k32 step
+// from the 16-byte packed pieces of its two rows (v0: row g, v1: row g + 8).
+FQ_DEV void ra_fragment(uint4 v0, uint4 v1, int t, uint32_t (&a)[4]) {
+  const uint32_t sel = (t & 1) ? 0x7632u : 0x5410u;
+  const uint32_t x0 = __byte_perm((t & 2) ? v0.y : v0.x, (t & 2) ? v0.w : v0.z, sel);
+  const uint32_t x1 = __byte_perm((t & 2) ? v1.y : v1.x, (t & 2) ? v1.w : v1.z, sel);
+  unpack8_x16(x0, a[0], a[2]);
+  unpack8_x16(x1, a[1], a[3]);
+}
+
+template <int WGN, int BT>
+__global__ void __launch_bounds__(128 * (WGN + 1), 1)
+    wgmma_ra_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW,
+                    int split, int* __restrict__ ws, int* __restrict__ ctr) {
+#if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
+  using C = RaTr<WGN, BT>;
+  constexpr int STAGES = C::STAGES;
+  extern __shared__ uint8_t smem_raw[];
+  __shared__ int s_last;
+  const uint32_t base = (smem_u32(smem_raw) + 1023u) & ~1023u;
+  const uint32_t bar_base = base + STAGES * C::STAGE;  // full[s] at +8s, empty[s] at +8(STAGES+s)
+
+  const int tid = threadIdx.x;
+  const int wg = tid >> 7;
+  const int M = g.M, N = g.N, K = g.K;
+  const int m0 = blockIdx.x * BT;      // tokens
+  const int n0 = blockIdx.y * C::BNT;  // weight rows
+  const int K_all = (K + 127) / 128;
+  const int rank = blockIdx.z;
+  const int c0 = (rank * K_all) / split;
+  const int KC = ((rank + 1) * K_all) / split - c0;
+
+  if (tid == 0) {
+    for (int s = 0; s < STAGES; ++s) {
+      mbar_init(bar_base + 8 * s, 1);                  // one arrive.expect_tx per fill
+      mbar_init(bar_base + 8 * (STAGES + s), 4 * C::NC);  // one arrival per consumer warp
+    }
+  }
+  __syncthreads();
+  pdl_trigger();
+
+  if (wg == 0) {
+    // ------------------------------- producer ----------------------------------------------------
+    if constexpr (C::NC == 2) setmaxnreg_dec<40>();
+    if (tid == 0) {
+      tma_prefetch_desc(&tmA);
+      tma_prefetch_desc(&tmW);
+      const int n_first = KC < STAGES ? KC : STAGES;
+      for (int s = 0; s < n_first; ++s) {  // weights do not depend on the previous kernel
+        mbar_arrive_expect_tx(bar_base + 8 * s, C::STAGE);
+        tma_load_2d(base + s * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * s);
+      }
+      pdl_wait();
+      for (int s = 0; s < n_first; ++s) tma_load_2d(base + s * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * s);
+      for (int s = STAGES; s < KC; ++s) {
+        const int slot = s % STAGES;
+        mbar_wait(bar_base + 8 * (STAGES + slot), static_cast<uint32_t>((s / STAGES - 1) & 1));
+        mbar_arrive_expect_tx(bar_base + 8 * slot, C::STAGE);
+        tma_load_2d(base + slot * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * slot);
+        tma_load_2d(base + slot * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * slot);
+      }
+    }
+  } else {
+    // ------------------------------- consumers ---------------------------------------------------
+    if constexpr (C::NC == 2) setmaxnreg_inc<232>();
+    const int c = wg - 1;
+    const int lane = tid & 31, warp_in_wg = (tid >> 5) & 3;
+    const int g8 = lane >> 2, t4 = lane & 3;
+    // this thread's weight rows inside the tile: g8 and g8 + 8 of its warp's 16 (64 bytes a row)
+    const uint32_t wrow = C::ACT_BYTES + (c * 64 + warp_in_wg * 16 + g8) * 64;
+    int acc[C::ACC];  // not initialised: the first wgmma runs with scale-d = 0
+    // The packed pieces of the next stage are loaded while this stage's wgmmas run; the A
+    // registers are only written (ra_fragment) once those have retired: ptxas serializes every
+    // wgmma of a kernel that defines wgmma input registers while a wgmma is in flight (C7513),
+    // even registers the in-flight ones do not read. The other consumer warpgroup (wgn = 2)
+    // keeps the tensor cores busy while this one converts.
+    uint4 raw[2][4];
+    auto load_raw = [&](int s) {
+      const int slot = s % STAGES;
+      mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
+      const uint32_t sb = base + slot * C::STAGE + wrow;
+#pragma unroll
+      for (int kk = 0; kk < 4; ++kk) {
+        raw[0][kk] = lds128(sb + 16 * kk);
+        raw[1][kk] = lds128(sb + 512 + 16 * kk);
+      }
+    };
+    load_raw(0);
+    for (int s = 0; s < KC; ++s) {
+      const int slot = s % STAGES;
+      uint32_t a[4][4];
+#pragma unroll
+      for (int kk = 0; kk < 4; ++kk) ra_fragment(raw[0][kk], raw[1][kk], t4, a[kk]);
+      const uint64_t db = desc_sw128(base + slot * C::STAGE);
+      wgmma_fence();  // the A registers were just written
+#pragma unroll
+      for (int kk = 0; kk < 4; ++kk)  // +32 bytes per k32 step inside the swizzled 128-byte rows
+        WgmmaS8RA<BT>::mma(acc, a[kk], db + 2 * kk, (s > 0 || kk > 0) ? 1 : 0);
+      wgmma_commit();
+      if (s + 1 < KC) load_raw(s + 1);
+      wgmma_wait<0>();
+      if (lane == 0) mbar_arrive(bar_base + 8 * (STAGES + slot));  // this stage's tiles are read
+    }
+    fence_operand(acc);
+    if (split > 1) {  // the split-K fix-up of the kernel above, on this kernel's register order
+      constexpr int R4 = C::ACC / 4;
+      const int ct = tid - 128;
+      const size_t tile = static_cast<size_t>(blockIdx.y) * gridDim.x + blockIdx.x;
+      int4* wt = reinterpret_cast<int4*>(ws) + tile * split * (R4 * C::CTH);
+      int4* mine = wt + static_cast<size_t>(rank) * (R4 * C::CTH);
+#pragma unroll
+      for (int r = 0; r < R4; ++r)
+        mine[r * C::CTH + ct] = make_int4(acc[4 * r], acc[4 * r + 1], acc[4 * r + 2], acc[4 * r + 3]);
+      __threadfence();
+      named_bar_sync(2, C::CTH);
+      if (ct == 0) s_last = (atomicAdd(ctr + tile, 1) == split - 1) ? 1 : 0;
+      named_bar_sync(2, C::CTH);
+      if (!s_last) return;
+      __threadfence();
+      for (int q = 0; q < split; ++q) {
+        if (q == rank) continue;
+        const int4* src = wt + static_cast<size_t>(q) * (R4 * C::CTH);
+#pragma unroll
+        for (int r = 0; r < R4; ++r) {
+          const int4 v = __ldcg(src + r * C::CTH + ct);
+          acc[4 * r] += v.x;
+          acc[4 * r + 1] += v.y;
+          acc[4 * r + 2] += v.z;
+          acc[4 * r + 3] += v.w;
+        }
+      }
+      if (ct == 0) ctr[tile] = 0;
+    }
+    pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
+
+    // ---- epilogue: acc[4j + e] = (row n, token 8j + 2t + e), acc[4j + 2 + e] = (row n + 8, same)
+    const int n = n0 + c * 64 + warp_in_wg * 16 + g8;
+    const bool nok0 = n < N, nok1 = n + 8 < N;
+    const bool has_bias = g.bias != nullptr;
+    const float s0 = nok0 ? g.w_scale[n] : 0.f, s1 = nok1 ? g.w_scale[n + 8] : 0.f;
+    const float b0 = (has_bias && nok0) ? g.bias[n] : 0.f, b1 = (has_bias && nok1) ? g.bias[n + 8] : 0.f;
+#pragma unroll
+    for (int j = 0; j < BT / 8; ++j) {
+#pragma unroll
+      for (int e = 0; e < 2; ++e) {
+        const int m = m0 + 8 * j + 2 * t4 + e;
+        if (m >= M) continue;
+        const float d = g.delta[m];
+        const size_t o = static_cast<size_t>(m) * N + n;
+        if (nok0) store1(g.out, g.out_dtype, o, epi_int(acc[4 * j + e] >> 4, d, s0, b0, has_bias));
+        if (nok1) store1(g.out, g.out_dtype, o + 8, epi_int(acc[4 * j + 2 + e] >> 4, d, s1, b1, has_bias));
+      }
+    }
+  }
+#else
+  (void)g;
+  (void)tmA;
+  (void)tmW;
+  (void)split;
+  (void)ws;
+  (void)ctr;
+  __trap();
+#endif
+}
+
+template <int WGN, int BT>
+cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
+  using C = RaTr<WGN, BT>;
+  auto kern = wgmma_ra_kernel<WGN, BT>;
+  cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
+  if (e != cudaSuccess) return e;
+  CUtensorMap tmA, tmW;
+  if (!make_map(&tmA, g.a, static_cast<uint64_t>(g.K), static_cast<uint64_t>(g.M), 128, BT, true)) return cudaErrorInvalidValue;
+  if (!make_map(&tmW, g.w, static_cast<uint64_t>(g.K) / 2, static_cast<uint64_t>(g.N), 64, C::BNT, false))
+    return cudaErrorInvalidValue;
+  cudaLaunchAttribute attr[1];
+  const cudaLaunchConfig_t cfg = launch_config(dim3((g.M + BT - 1) / BT, (g.N + C::BNT - 1) / C::BNT, split),
+                                               dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
+  return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW, split, ws, ctr);
+}
+
+// The register-A instances: (wgn, bn) = consumer warpgroups along the weight rows, tokens per CTA.
+template <typename F>
+bool visit_ra_tile(WgmmaCfg c, F&& f) {
+  if (c.wgm != 1 || c.cm != 1) return false;
+  if (c.wgn == 1 && c.bn == 64) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 64>{}), true;
+  if (c.wgn == 1 && c.bn == 128) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 128>{}), true;
+  if (c.wgn == 1 && c.bn == 256) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 256>{}), true;
+  if (c.wgn == 2 && c.bn == 64) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 64>{}), true;
+  if (c.wgn == 2 && c.bn == 128) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 128>{}), true;
+  if (c.wgn == 2 && c.bn == 256) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 256>{}), true;
+  return false;
+}
+
 }  // namespace
 
 bool wgmma_has_instance(WgmmaCfg c) {
-  return c.split >= 1 && visit_tile(c, [](auto) {});
+  if (c.split < 1) return false;
+  return c.ra ? visit_ra_tile(c, [](auto, auto) {}) : visit_tile(c, [](auto) {});
 }
 
 bool wgmma_compiled() {
@@ -505,12 +735,13 @@ bool wgmma_compiled() {
 }
 
 size_t wgmma_tiles(int M, int N, WgmmaCfg c) {
-  const int bmt = 64 * c.wgm, bnt = c.bn * c.wgn;
+  // register-A: bn tokens x 64 wgn weight rows per CTA; otherwise 64 wgm tokens x bn wgn rows
+  const int bmt = c.ra ? c.bn : 64 * c.wgm, bnt = c.ra ? 64 * c.wgn : c.bn * c.wgn;
   return static_cast<size_t>((M + bmt - 1) / bmt) * ((N + bnt - 1) / bnt);
 }
 size_t wgmma_workspace_words(int M, int N, WgmmaCfg c) {
   if (c.split <= 1) return 0;
-  return wgmma_tiles(M, N, c) * c.split * static_cast<size_t>(64 * c.wgm) * (c.bn * c.wgn);
+  return wgmma_tiles(M, N, c) * c.split * static_cast<size_t>(64 * c.wgm) * (c.bn * c.wgn);  // tile area, either kind
 }
 
 cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
@@ -518,6 +749,14 @@ cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, in
   if (g.K % 32 != 0 || g.K <= 0) return cudaErrorInvalidValue;
   if (cfg.split < 1 || cfg.split > (g.K + 127) / 128) return cudaErrorInvalidValue;
   if (cfg.split > 1 && (ws == nullptr || ctr == nullptr)) return cudaErrorInvalidValue;
+  if (cfg.ra) {  // register-A: INT4 weights only, no cluster, no unpacker warps
+    if (wbits != 4 || cfg.unpackers) return cudaErrorInvalidValue;
+    cudaError_t r = cudaErrorInvalidValue;
+    visit_ra_tile(cfg, [&](auto wgn, auto bt) {
+      r = launch_ra_t<decltype(wgn)::value, decltype(bt)::value>(g, cfg.split, ws, ctr, stream, pdl);
+    });
+    return r;
+  }
   if (wbits == 4) {
     if (cfg.cm == 1 && !cfg.unpackers) return launch_tiles<4, 0>(g, cfg, ws, ctr, stream, pdl);
     return launch_tiles<4, 1>(g, cfg, ws, ctr, stream, pdl);

@@ -275,6 +275,56 @@ def test_wgmma_split_k_paths(rng, bits, kind, wgm, wgn, bn, split):
         _check_linear(_cfg(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
 
 
+@pytest.mark.parametrize("wgn,bt", [(1, 64), (2, 64), (1, 128), (2, 128), (1, 256), (2, 256)])
+def test_wgmma_register_a_paths(rng, wgn, bt):
+    """Kind 10 (INT4 weights as wgmma's register operand, tokens on its N side): the reference's
+    bits on the tile's own shape, with M, N and K off the tile (TMA zero-fills past each edge),
+    a single 128-channel chunk and an odd chunk count (the two register sets alternate), one
+    token and far more tokens than one tile."""
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    if 10 in SKIP_KINDS:
+        pytest.skip("kind 10 faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    for m, k, n in [(bt, 1024, 64 * wgn), (300, 1056, 520), (1024, 2048, 128 * wgn + 8), (65, 96, 30),
+                    (130, 4096, 192 * wgn), (1, 128, 64), (41, 1536, 1536), (167, 2048, 2048), (7, 32 * 3, 8)]:
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
+        _check_linear(_cfg(a, delta, wq, s, b, 4, 10, 1, wgn, bt), a, delta, w, s, b, torch.float32)
+    # other output dtypes and no bias: one rounding of the float32 result
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 77, 512, 136, 4, with_bias=False)
+    for dt in (torch.bfloat16, torch.float16):
+        y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None, 4, 10, 1, wgn, bt, dt, 0)
+        _check_linear(y, a, delta, w, s, None, dt)
+
+
+@pytest.mark.parametrize("wgn,bt", [(1, 64), (2, 64), (1, 128), (2, 128)])
+@pytest.mark.parametrize("split", [2, 3, 8])
+def test_wgmma_register_a_split_k_paths(rng, wgn, bt, split):
+    """Kind 10 with K split across CTAs: ragged chunk counts, several tiles, the tickets reset."""
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    if 10 in SKIP_KINDS:
+        pytest.skip("kind 10 faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    for m, k, n in [(41, 1024, 1000), (50, 4096, 1024), (64, 1056, 200), (130, 2080, 520), (3, 32 * 128 + 96, 72)]:
+        if split > (k + 127) // 128:
+            continue
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
+        _check_linear(_cfg(a, delta, wq, s, b, 4, 10, 1, wgn, bt, split), a, delta, w, s, b, torch.float32)
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 2048, 1024, 4)
+    for _ in range(2):
+        _check_linear(_cfg(a, delta, wq, s, b, 4, 10, 1, wgn, bt, split), a, delta, w, s, b, torch.float32)
+
+
+def test_wgmma_register_a_refuses_int8_and_unknown_tiles(rng):
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 256, 128, 8)
+    with pytest.raises(RuntimeError, match="INT4 weights only"):
+        _cfg(a, delta, wq, s, b, 8, 10, 1, 1, 64)
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 256, 128, 4)
+    with pytest.raises(RuntimeError, match=r"no wgmma instance \(wgm, wgn, bn\) = \(2, 1, 64\) for kind 10"):
+        _cfg(a, delta, wq, s, b, 4, 10, 2, 1, 64)
+
+
 def test_wgmma_split_k_refuses_bad_splits(rng):
     if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
         pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
@@ -427,7 +477,7 @@ def test_require_names_the_op():
 @pytest.mark.skipif(shutil.which("compute-sanitizer") is None, reason="compute-sanitizer not on PATH")
 def test_compute_sanitizer_memcheck():
     env = dict(os.environ, PYTHONPATH=str(HERE.parents[1]))
-    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8, 9) if k not in SKIP_KINDS)
+    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8, 9, 10) if k not in SKIP_KINDS)
     proc = subprocess.run(["compute-sanitizer", "--tool", "memcheck", "--error-exitcode", "3", sys.executable,
                            str(HERE / "sanitize_kernels.py"), "--kinds", kinds], capture_output=True, text=True,
                           env=env, timeout=900)
