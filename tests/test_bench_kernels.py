@@ -104,16 +104,17 @@ def test_wgmma_split_cfgs_only_where_the_tiles_leave_sms_idle():
 
 def test_ra_cfgs_take_the_token_tiles_the_batch_needs_and_split_where_the_machine_idles():
     from fq.bench.kernels import RA_TILES, ra_cfgs
-    # 41 tokens: only the 64-token tiles; N = 1536 in 64 / 128 weight rows is 24 / 12 CTAs, so
+    # 41 tokens: the 48- and 64-token tiles; N = 1536 in 64 / 128 weight rows is 24 / 12 CTAs, so
     # every split that keeps two 128-channel chunks per CTA within two waves is listed
     cfgs = ra_cfgs(41, 1536, 1536, 132)
-    assert {c[0] for c in cfgs} == {10} and {c[3] for c in cfgs} == {64}
+    assert {c[0] for c in cfgs} == {10} and {c[3] for c in cfgs} == {48, 64}
+    assert {c[3] for c in ra_cfgs(16, 2048, 4096, 132)} == {16, 32, 48, 64}
     assert (10, 1, 1, 64) in cfgs and (10, 1, 2, 64) in cfgs and (10, 1, 1, 64, 6) in cfgs
     assert (10, 1, 1, 64, 8) not in cfgs  # 12 chunks: 8 CTAs would keep fewer than two each
     # 256 tokens, N = 4096: every tile up to 256 tokens; 64-token x 64-row tiles are 4 x 64 = 256
     # CTAs, a wave already, so that tile is not split
     cfgs = ra_cfgs(256, 2048, 4096, 132)
-    assert {tuple(c[:4]) for c in cfgs} == {(10, *t) for t in RA_TILES}
+    assert {tuple(c[:4]) for c in cfgs} == {(10, *t) for t in RA_TILES if t[2] >= 64}
     assert not [c for c in cfgs if c[1:4] == (1, 1, 64) and len(c) == 5]
     for c in cfgs:
         if len(c) == 5:

@@ -252,18 +252,19 @@ def wgmma_split_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
     return out
 
 
-RA_TILES = ((1, 1, 64), (1, 2, 64), (1, 1, 128), (1, 2, 128), (1, 1, 256), (1, 2, 256))  # kind 10: (1, wgn, tokens)
+RA_TILES = tuple((1, wgn, bt) for bt in (16, 32, 48, 64, 128, 256) for wgn in (1, 2))  # kind 10: (1, wgn, tokens)
 
 
 def ra_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
-    """Configurations of the register-A wgmma kernel (kind 10, INT4 weights) from 33 tokens: its
-    token tiles (64, 128, 256 per CTA) up to the first that holds the batch, unsplit, and split-K
-    where the unsplit tiles fill less than one wave (as :func:`wgmma_split_cfgs`)."""
+    """Configurations of the register-A wgmma kernel (kind 10, INT4 weights): the token tiles
+    (16-256 per CTA) that hold the batch without a whole idle 64-token block (below 64 tokens only
+    those that hold it in one tile), unsplit, and split-K where the unsplit tiles fill less than
+    one wave (as :func:`wgmma_split_cfgs`)."""
     chunks = (K + 127) // 128
     out = []
     for p in RA_TILES:
         _, wgn, bt = p
-        if bt >= M + 64:  # a larger token tile than the batch needs
+        if bt >= M + 64 or (bt < 64 and bt < M):  # more tokens than needed, or small tiles side by side
             continue
         out.append((10, *p))
         tiles = -(-M // bt) * -(-N // (64 * wgn))
@@ -322,7 +323,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                 for wgm, wgn, bn in ((2, 1, 256), (2, 1, 128), (1, 2, 128)):  # 2-CTA clusters, shared weights
                     cfgs.append((4, wgm, wgn, bn))
                 cfgs += wgmma_split_cfgs(M, K, N, sms)
-            if M > 32 and cc == (9, 0):  # INT4 weights as wgmma's register operand
+            if cc == (9, 0):  # INT4 weights as wgmma's register operand
                 cfgs += ra_cfgs(M, K, N, sms)
             cfgs = [c for c in cfgs if c[0] not in skip_kinds]
             for bits, Ws in ((4, W4), (8, W8)):

@@ -68,7 +68,8 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
 // zeroed ticket counter per tile, wgmma_tiles(), like the small-M kernel).
 // ra: INT4 weights as the register operand (weight rows on wgmma's M side, 64 per consumer
 // warpgroup, read from the packed tile into registers; tokens on its N side from shared memory):
-// CTA tile bn tokens x 64 * wgn weight rows, (wgn, bn) in {1, 2} x {64, 128, 256}, wgm = 1, cm = 1.
+// CTA tile bn tokens x 64 * wgn weight rows, (wgn, bn) in {1, 2} x {16, 32, 48, 64, 128, 256}, wgm = 1,
+// cm = 1.
 struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; int split = 1; bool ra = false; };
 bool wgmma_has_instance(WgmmaCfg c);  // the tile, cluster and split exist (any wbits)
 size_t wgmma_workspace_words(int M, int N, WgmmaCfg c);

@@ -494,7 +494,9 @@ cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaS
 // ---------------------------------------------------------------------------------------------
 // Register-A variant for INT4 weights (kind 10): the operands swap sides. Weight rows are
 // wgmma's M side (64 per consumer warpgroup) and come from registers; tokens are its N side (BT
-// per CTA, 64 / 128 / 256) and come from shared memory as above (TMA, 128-byte swizzle, K-major).
+// per CTA, 16 / 32 / 48 / 64 / 128 / 256) and come from shared memory as above (TMA, 128-byte
+// swizzle, K-major). At a few tokens this is a weight-streaming kernel like the small-M one, with
+// wgmma's 64-row tiles in place of mma.sync's 16-row ones.
 // Each consumer thread reads its A fragment for a 128-channel chunk straight from the packed
 // weight tile: per row and k32 step one 16-byte load holds the row's 32 channels, of which the
 // fragment takes channels 4t..4t+3 (register 0 / 1) and 16+4t..16+4t+3 (register 2 / 3), i.e.
@@ -508,14 +510,14 @@ cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaS
 template <int WGN, int BT>
 struct RaTr {
   static_assert(WGN == 1 || WGN == 2, "consumer warpgroups along the weight rows");
-  static_assert(BT == 64 || BT == 128 || BT == 256, "tokens per CTA");
+  static_assert(BT == 16 || BT == 32 || BT == 48 || BT == 64 || BT == 128 || BT == 256, "tokens per CTA");
   static constexpr int NC = WGN;
   static constexpr int NTH = 128 * (NC + 1);
   static constexpr int CTH = 128 * NC;
   static constexpr int BNT = 64 * WGN;                // weight rows per CTA
   static constexpr int ACT_BYTES = BT * 128;          // one 128-channel chunk of BT tokens
   static constexpr int W_BYTES = BNT * 64;            // packed INT4 rows of the chunk
-  static constexpr int STAGE = ACT_BYTES + W_BYTES;   // a multiple of 4096: slots stay 1024-aligned
+  static constexpr int STAGE = ACT_BYTES + W_BYTES;   // a multiple of 1024: slots stay 1024-aligned
   static constexpr int BUDGET = 200 * 1024;
   static constexpr int S0 = BUDGET / STAGE;
   static constexpr int STAGES = S0 > 8 ? 8 : (S0 < 2 ? 2 : S0);
@@ -709,6 +711,12 @@ cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStr
 template <typename F>
 bool visit_ra_tile(WgmmaCfg c, F&& f) {
   if (c.wgm != 1 || c.cm != 1) return false;
+  if (c.wgn == 1 && c.bn == 16) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 16>{}), true;
+  if (c.wgn == 1 && c.bn == 32) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 32>{}), true;
+  if (c.wgn == 1 && c.bn == 48) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 48>{}), true;
+  if (c.wgn == 2 && c.bn == 16) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 16>{}), true;
+  if (c.wgn == 2 && c.bn == 32) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 32>{}), true;
+  if (c.wgn == 2 && c.bn == 48) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 48>{}), true;
   if (c.wgn == 1 && c.bn == 64) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 64>{}), true;
   if (c.wgn == 1 && c.bn == 128) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 128>{}), true;
   if (c.wgn == 1 && c.bn == 256) return f(std::integral_constant<int, 1>{}, std::integral_constant<int, 256>{}), true;

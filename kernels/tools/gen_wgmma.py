@@ -61,7 +61,7 @@ template <> struct WgmmaS8RA<{n}> {{
 """
 
 
-src = (HDR + "".join(one(n) for n in (64, 128, 256)) + "".join(one_ra(n) for n in (64, 128, 256))
+src = (HDR + "".join(one(n) for n in (64, 128, 256)) + "".join(one_ra(n) for n in (16, 32, 48, 64, 128, 256))
        + "}  // namespace fqk\n")
 out = pathlib.Path(__file__).resolve().parents[1] / "src" / "wgmma_s8.cuh"
 out.write_text(src)

@@ -275,7 +275,7 @@ def test_wgmma_split_k_paths(rng, bits, kind, wgm, wgn, bn, split):
         _check_linear(_cfg(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
 
 
-@pytest.mark.parametrize("wgn,bt", [(1, 64), (2, 64), (1, 128), (2, 128), (1, 256), (2, 256)])
+@pytest.mark.parametrize("wgn,bt", [(w, t) for t in (16, 32, 48, 64, 128, 256) for w in (1, 2)])
 def test_wgmma_register_a_paths(rng, wgn, bt):
     """Kind 10 (INT4 weights as wgmma's register operand, tokens on its N side): the reference's
     bits on the tile's own shape, with M, N and K off the tile (TMA zero-fills past each edge),
@@ -296,7 +296,7 @@ def test_wgmma_register_a_paths(rng, wgn, bt):
         _check_linear(y, a, delta, w, s, None, dt)
 
 
-@pytest.mark.parametrize("wgn,bt", [(1, 64), (2, 64), (1, 128), (2, 128)])
+@pytest.mark.parametrize("wgn,bt", [(1, 16), (2, 48), (1, 64), (2, 64), (1, 128), (2, 128)])
 @pytest.mark.parametrize("split", [2, 3, 8])
 def test_wgmma_register_a_split_k_paths(rng, wgn, bt, split):
     """Kind 10 with K split across CTAs: ragged chunk counts, several tiles, the tickets reset."""
