@@ -21,47 +21,34 @@ template <int N> struct WgmmaS8;
 template <int N> struct WgmmaS8RA;
 """
 
-def one(n):
+def one(n, register_a=False):
+    """WgmmaS8<n> (A from a descriptor) or WgmmaS8RA<n> (A from four registers)."""
     r = n // 2
     regs = ", ".join(f"%{i}" for i in range(r))
     outs = ", ".join(f'"+r"(d[{i}])' for i in range(r))
+    if register_a:
+        name, a_param, a_operand, a_inputs, nin = ("WgmmaS8RA", "const uint32_t (&a)[4]",
+                                                   f"{{%{r}, %{r + 1}, %{r + 2}, %{r + 3}}}",
+                                                   '"r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), ', 5)
+    else:
+        name, a_param, a_operand, a_inputs, nin = "WgmmaS8", "uint64_t da", f"%{r}", '"l"(da), ', 2
     return f"""
-template <> struct WgmmaS8<{n}> {{
+template <> struct {name}<{n}> {{
   static constexpr int REGS = {r};
-  __device__ __forceinline__ static void mma(int (&d)[{r}], uint64_t da, uint64_t db, int scale_d) {{
+  __device__ __forceinline__ static void mma(int (&d)[{r}], {a_param}, uint64_t db, int scale_d) {{
 #if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
     asm volatile(
-        "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{r + 2}, 0;\\n"
-        "wgmma.mma_async.sync.aligned.m64n{n}k32.s32.s8.s8 {{{regs}}}, %{r}, %{r + 1}, p;\\n}}\\n"
+        "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{r + nin}, 0;\\n"
+        "wgmma.mma_async.sync.aligned.m64n{n}k32.s32.s8.s8 {{{regs}}}, {a_operand}, %{r + nin - 1}, p;\\n}}\\n"
         : {outs}
-        : "l"(da), "l"(db), "r"(scale_d));
+        : {a_inputs}"l"(db), "r"(scale_d));
 #endif
   }}
 }};
 """
 
 
-def one_ra(n):
-    r = n // 2
-    regs = ", ".join(f"%{i}" for i in range(r))
-    outs = ", ".join(f'"+r"(d[{i}])' for i in range(r))
-    return f"""
-template <> struct WgmmaS8RA<{n}> {{
-  static constexpr int REGS = {r};
-  __device__ __forceinline__ static void mma(int (&d)[{r}], const uint32_t (&a)[4], uint64_t db, int scale_d) {{
-#if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
-    asm volatile(
-        "{{\\n.reg .pred p;\\nsetp.ne.b32 p, %{r + 5}, 0;\\n"
-        "wgmma.mma_async.sync.aligned.m64n{n}k32.s32.s8.s8 {{{regs}}}, {{%{r}, %{r + 1}, %{r + 2}, %{r + 3}}}, %{r + 4}, p;\\n}}\\n"
-        : {outs}
-        : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "l"(db), "r"(scale_d));
-#endif
-  }}
-}};
-"""
-
-
-src = (HDR + "".join(one(n) for n in (64, 128, 256)) + "".join(one_ra(n) for n in (16, 32, 48, 64, 128, 256))
+src = (HDR + "".join(one(n) for n in (64, 128, 256)) + "".join(one(n, True) for n in (16, 32, 48, 64, 128, 256))
        + "}  // namespace fqk\n")
 out = pathlib.Path(__file__).resolve().parents[1] / "src" / "wgmma_s8.cuh"
 out.write_text(src)
