@@ -112,8 +112,8 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4), 9 kind 1 with the lean stage
 // issue (per-thread copy pointers computed once; INT4 through the s8 MMA), 10 wgmma with the INT4
 // weights as the register operand (weight rows on wgmma's M side; INT4 only). Auto dispatch uses
-// kinds 1 and 3; the others are chosen explicitly or by a dispatch table until a sweep shows where
-// they win (docs/kernels.md).
+// kinds 1, 3 and, for INT4 above 64 tokens, 10; the others are chosen explicitly or by a dispatch
+// table until a sweep shows where they win (docs/kernels.md).
 // p0..p2: small-M (nt, wr, split), wgmma (wgm, wgn, bn), or for kind 10 (1, wgn, tokens per CTA);
 // p3: the wgmma kinds' split-K (0: none).
 // Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
@@ -190,6 +190,37 @@ fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
     if (cost < best * 0.999) { best = cost; pick = {c.wgm, c.wgn, c.bn}; }
   }
   return pick;
+}
+
+// INT4 above 64 tokens: kind 10, the weights as wgmma's register operand, with two consumer
+// warpgroups (128 weight rows) per CTA and the token tile (64, 128 or 256) of the fewest
+// tile-waves weighted by a per-tile efficiency; split-K as wgmma_auto's where the tiles fill at most
+// half a wave. From the H200 sweep of 2026-12-21 (results/bench/sweep-main-h200-2026-12-21.json,
+// 22 shapes at 256 and 1024 tokens; held out: the 7 of sweep-m167/-m712 of the same day with kind-10
+// records): two warpgroups were fastest at every shape; the rule's pick was the fastest kind-10
+// configuration at 26 of 29 (within 7% at the others) and took 0.90x the time of the kind-3 choice
+// below (geometric mean; 0.73x at pi0.5's 16384 x 2048; slower only at 1024 tokens of 2048 x 4096,
+// 1.06x, and 1024 x 8192, 1.12x, where kind 3's 128 x 256 tile wins, and 1.01x at 4096 x 1024).
+fqk::WgmmaCfg wgmma_ra_auto(int64_t M, int64_t N, int64_t K, int sms) {
+  struct Cand { int bt; double eff; };
+  const Cand cands[] = {{64, 0.75}, {128, 1.0}, {256, 1.08}};
+  const int64_t rows = (N + 127) / 128;
+  double best = 1e300;
+  int bt = 64;
+  int64_t tiles = 0;
+  for (const Cand& c : cands) {
+    const int64_t t = ((M + c.bt - 1) / c.bt) * rows;
+    const double cost = static_cast<double>((t + sms - 1) / sms) * c.bt / c.eff;
+    if (cost < best * 0.999) { best = cost; bt = c.bt; tiles = t; }
+  }
+  fqk::WgmmaCfg c{1, 2, bt};
+  c.ra = true;
+  const int64_t kc = (K + 127) / 128;
+  if (2 * tiles <= sms && K >= 2048) {
+    const int64_t split = std::min<int64_t>({sms / std::max<int64_t>(tiles, 1), 4, kc / 2});
+    if (split >= 2) c.split = static_cast<int>(split);
+  }
+  return c;
 }
 
 // Kind 0: the wgmma kernel above 64 tokens, and from 33 tokens where it wins on the H100: wide
@@ -441,7 +472,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
   };
   if (kind == 0) {
     if (auto_takes_wgmma(M, N, Kp, wb) && wgmma_ok(codes)) {
-      wgmma(wgmma_auto(M, N, Kp, sms, wb));
+      wgmma(wb == 4 && M > 64 ? wgmma_ra_auto(M, N, Kp, sms) : wgmma_auto(M, N, Kp, sms, wb));
     } else {
       skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
     }

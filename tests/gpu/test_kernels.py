@@ -760,6 +760,34 @@ def test_auto_wgmma_split_k(rng, bits, m, k, n, split, heuristic_dispatch, tmp_p
     assert len(wg) == 1 and wg[0][2] == split, grids
 
 
+@pytest.mark.parametrize("m,k,n,bt,split", [
+    (256, 2048, 4096, 64, 1),     # 128 tiles of 64 tokens x 128 rows: one wave
+    (256, 1536, 4608, 128, 1),    # 144 tiles of 64 would take two waves, 72 of 128 one
+    (1024, 2048, 12288, 256, 1),  # 384 tiles of 256 (3 waves) against 768 of 128 (6)
+    (1024, 4096, 1024, 64, 1),
+    (1024, 2048, 2048, 128, 1),
+    (167, 6144, 2048, 64, 2),     # 48 tiles: split-K in two
+    (100, 4096, 1024, 64, 4),     # 16 tiles: four
+])
+def test_auto_register_a_above_64_tokens(rng, m, k, n, bt, split, heuristic_dispatch, tmp_path):
+    """Above 64 tokens INT4 runs kind 10 (the register-A wgmma) with two consumer warpgroups, the
+    token tile of the fewest efficiency-weighted tile-waves and split-K where the tiles fill at most
+    half the machine (`wgmma_ra_auto`, docs/kernels.md, Dispatch); the grid (token tiles, 128-row
+    tiles, split) shows the choice, and the output has the reference's bits."""
+    import re
+    if torch.cuda.get_device_properties(DEV).multi_processor_count != 132:
+        pytest.skip("the expected tiles are those of a 132-SM device")
+    a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
+    y, grids = _kernel_grids(lambda: kernels.w4a4_linear(*(t.to(DEV) for t in (a, delta, wq, s, b)),
+                                                         out_dtype=torch.float32), tmp_path)
+    _check_linear(y, a, delta, w, s, b, torch.float32)
+    wg = [(nm, g) for nm, g in grids if "wgmma" in nm]
+    assert len(wg) == 1, grids
+    tmpl = re.search(r"wgmma_ra_kernel<(\d+), (\d+)>", wg[0][0])
+    assert tmpl and (int(tmpl.group(1)), int(tmpl.group(2))) == (2, bt), wg
+    assert wg[0][1] == (-(-m // bt), -(-n // 128), split), wg
+
+
 @pytest.mark.parametrize("bits", [4, 8])
 def test_auto_small_m_token_groups(rng, bits, heuristic_dispatch):
     """The automatic small-M choice at 33-48 tokens runs the 48-token groups (nt = 6 in the
