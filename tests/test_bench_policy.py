@@ -594,3 +594,29 @@ def test_compile_cache_round_trip_in_fresh_processes(tmp_path):
     bad.write_bytes(b"not a cache")
     with pytest.raises(ValueError, match="compile-pi05-h200.bin"):
         load_compile_cache(bad)
+
+
+def test_time_call_keeps_the_garbage_collector_off_only_during_the_timed_calls():
+    """time_call: the warm-ups run with the collector as the caller had it, the timed calls with
+    it off, and the caller's setting comes back afterwards (also when a timed call raises)."""
+    import gc
+    from fq.bench.policy import time_call
+    seen = []
+    r = time_call(lambda: seen.append(gc.isenabled()), warmup=3, iterations=5, device=torch.device("cpu"))
+    assert gc.isenabled()
+    assert seen == [True] * 3 + [False] * 5 and r["iterations"] == 5 and r["gc_during_timing"] is False
+    calls = []
+
+    def boom():
+        calls.append(1)
+        if len(calls) > 2:
+            raise RuntimeError("timed call fails")
+    with pytest.raises(RuntimeError, match="timed call fails"):
+        time_call(boom, warmup=2, iterations=4, device=torch.device("cpu"))
+    assert gc.isenabled()
+    gc.disable()
+    try:  # a caller that had it off keeps it off
+        time_call(lambda: None, warmup=1, iterations=2, device=torch.device("cpu"))
+        assert not gc.isenabled()
+    finally:
+        gc.enable()

@@ -71,6 +71,10 @@ def time_call(fn, warmup: int, iterations: int, device: torch.device) -> dict:
 
     The first call (compilation, CUDA-graph capture, lazy initialization) is timed on its own
     (``first_call_s``) and counts as the first of the ``warmup`` calls (made even if warmup = 0).
+    Python's cyclic garbage collector is run once after the warm-ups and kept off during the timed
+    calls, as ``timeit`` does: a collection's cost grows with the objects the arm's compilation
+    left alive (more after a cold compile than after a cached one), and it should not land in
+    the timed calls of one arm and not of another.
     """
     t = time.perf_counter()
     fn()
@@ -80,20 +84,27 @@ def time_call(fn, warmup: int, iterations: int, device: torch.device) -> dict:
         fn()
     _sync(device)
     ts = []
-    for _ in range(iterations):
-        if device.type == "cuda":
-            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            s.record()
-            fn()
-            e.record()
-            torch.cuda.synchronize()
-            ts.append(s.elapsed_time(e))
-        else:
-            t = time.perf_counter()
-            fn()
-            ts.append((time.perf_counter() - t) * 1e3)
+    gc.collect()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(iterations):
+            if device.type == "cuda":
+                s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+                s.record()
+                fn()
+                e.record()
+                torch.cuda.synchronize()
+                ts.append(s.elapsed_time(e))
+            else:
+                t = time.perf_counter()
+                fn()
+                ts.append((time.perf_counter() - t) * 1e3)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return {"median_ms": statistics.median(ts), "p10_ms": _percentile(ts, 0.1), "p90_ms": _percentile(ts, 0.9),
-            "iterations": iterations, "warmup": warmup, "first_call_s": first_call_s}
+            "iterations": iterations, "warmup": warmup, "first_call_s": first_call_s, "gc_during_timing": False}
 
 
 def fast_build_preset(name: str):
