@@ -144,11 +144,17 @@ paper_lat = [{"platform": "paper: Orin, GR00T N1.7", "method": ARM_LABEL[a], "so
 bench_files = sorted(Path(f) for f in glob.glob(str(root / BENCH_GLOB)))
 docs = [(f, json.loads(f.read_text())) for f in bench_files]
 # the chart shows the newest complete run per (policy, device, size), the one with most arms on
-# its day; the table lists every file
+# its day, among runs of the protocol itself (all Dynamo guards, the engine forwards; the A/B
+# variants `--guards tensors` and `--stock-forwards` stay in the table only); the table lists every file
+def protocol_run(doc):
+    return doc.get("guards", "all") == "all" and doc.get("engine_forwards", True) is not False
+
+
 latest = {}
 for f, doc in sorted(docs, key=lambda fd: (fd[1].get("date", ""), not fd[1].get("partial", False),
                                            sum("median_ms" in r for r in fd[1].get("arms", {}).values()))):
-    latest[(doc.get("policy"), doc.get("device"), doc.get("size"))] = (f, doc)
+    if protocol_run(doc) or (doc.get("policy"), doc.get("device"), doc.get("size")) not in latest:
+        latest[(doc.get("policy"), doc.get("device"), doc.get("size"))] = (f, doc)
 here_lat, bench_rows, comp_rows = [], [], []
 for f, doc in docs:
     # the chart shows runs of the current record format (policy id and size); the table lists all
