@@ -276,9 +276,14 @@ def ra_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
     return out
 
 
-def run_sweep(shapes, ms, log=print, skip_kinds=()):
+def run_sweep(shapes, ms, log=print, skip_kinds=(), with_prologue=False):
     """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
     ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run).
+    ``with_prologue``: time each configuration with the runtime prologue in front (prologue, then
+    the GEMM on its codes: the pair a policy runs, as the main table's linear columns), so the
+    GEMM's start behind a kernel other than itself is in the time; records get ``"prologue": true``.
+    Without it consecutive GEMMs of one configuration overlap under programmatic dependent launch
+    (the next one's weight loads start during this one's last wave), which a policy never does.
     Every configuration, and the automatic choice, is first run once on the first weight copy
     and its output compared element for element with :func:`fq.integer.integer_linear` (eq.
     integer, float32, rounded once to bfloat16): one that differs is recorded with ``err`` and not
@@ -300,6 +305,9 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
         for M in ms:
             X = torch.randn(M, K, device="cuda", dtype=torch.bfloat16, generator=g)
             codes = {bits: torch.ops.fq.prologue(X, None, 64, bits, 1.0) for bits in (4, 8)}
+
+            def codes_for(bits, X=X, codes=codes):  # the prologue's (codes, delta): run again, or kept
+                return torch.ops.fq.prologue(X, None, 64, bits, 1.0) if with_prologue else codes[bits]
             cfgs = []
             if M <= 64:
                 nt = 2 if M <= 16 else (4 if M <= 32 else 8)
@@ -335,12 +343,16 @@ def run_sweep(shapes, ms, log=print, skip_kinds=()):
                         continue
                     p3 = rest[0] if rest else 0
 
-                    def run(w, kind=kind, p0=p0, p1=p1, p2=p2, p3=p3, C=C, D=D, bits=bits):
+                    def run(w, kind=kind, p0=p0, p1=p1, p2=p2, p3=p3, bits=bits, codes_for=codes_for):
+                        C, D = codes_for(bits)
                         return _linear_cfg(C, D, w, s, b, bits, kind, p0, p1, p2, None, p3)
                     cands.append(({"kind": kind, "p": [p0, p1, p2], **({"split": p3} if p3 else {})}, run))
                 auto = {4: torch.ops.fq.w4a4_linear, 8: torch.ops.fq.w8a8_linear}[bits]
-                out += sweep_point({"shape": name, "M": M, "K": K, "N": N, "bits": bits}, cands,
-                                   lambda w, C=C, D=D, auto=auto: auto(C, D, w, s, b, None), Ws,
+
+                def run_auto(w, auto=auto, bits=bits, codes_for=codes_for):
+                    return auto(*codes_for(bits), w, s, b, None)
+                base = {"shape": name, "M": M, "K": K, "N": N, "bits": bits, **({"prologue": True} if with_prologue else {})}
+                out += sweep_point(base, cands, run_auto, Ws,
                                    lambda y, ref=ref: output_mismatch(y, ref), log, f"W{bits}")
         del W4, W8, w4_first
         torch.cuda.empty_cache()
@@ -662,6 +674,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep", action="store_true", help="also time explicit kernel configurations")
     ap.add_argument("--sweep-w4a16", action="store_true", help="also time the W4A16 configurations of the "
                     "modulation GEMVs (W4A16_SHAPES, token counts <= 16)")
+    ap.add_argument("--sweep-prologue", action="store_true", help="with --sweep: time each configuration with "
+                    "its prologue in front (prologue + GEMM, as the linear columns), not back to back alone")
     ap.add_argument("--pdl-ab", action="store_true", help="also time W4A4/W8A8 with programmatic dependent launch off")
     ap.add_argument("--no-w4a16", action="store_true")
     ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out")
@@ -697,7 +711,8 @@ def main(argv=None) -> int:
     rows = [] if args.no_rows else run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
     skip = {int(k) for k in args.skip_kinds.split(",") if k.strip()}
     sweep = []
-    parts = [(name, lambda kn=kn, name=name: run_sweep({name: kn}, ms, skip_kinds=skip))
+    parts = [(name, lambda kn=kn, name=name: run_sweep({name: kn}, ms, skip_kinds=skip,
+                                                     with_prologue=args.sweep_prologue))
              for name, kn in (shapes.items() if args.sweep else ())]
     parts += [(w4a16_shape_name(*sh[:2]), lambda sh=sh: run_sweep_w4a16([sh]))
               for sh in (W4A16_SHAPES if args.sweep_w4a16 else ())]

@@ -625,6 +625,32 @@ def test_sweep_refuses_a_configuration_with_wrong_outputs(monkeypatch):
     assert all(e["kind"] != 9 for e in kb.tuning_from_sweep(recs, min_gain=-1.0))
 
 
+def test_sweep_with_prologue_times_the_pair_and_checks_each_output(monkeypatch):
+    """`run_sweep(with_prologue=True)`: each timed closure runs the prologue on the activations and
+    then its GEMM on those codes (one prologue kernel per call in the profiler; none without the
+    option), every output is still checked against the integer reference, and the records say so."""
+    from fq.bench import kernels as kb
+    real, seen = kb.sweep_point, []
+
+    def spy(base, cands, auto, weights, *a, **kw):
+        seen.append((cands, auto, weights))
+        return real(base, cands, auto, weights, *a, **kw)
+    monkeypatch.setattr(kb, "sweep_point", spy)
+    for with_prologue, prologues in ((True, 1), (False, 0)):
+        seen.clear()
+        recs = kb.run_sweep({"t": (512, 256)}, [96], log=lambda *_: None, skip_kinds=SKIP_KINDS | {4, 7},
+                            with_prologue=with_prologue)
+        assert all(r.get("prologue", False) is with_prologue for r in recs)
+        assert not [r for r in recs if str(r.get("err", "")).startswith("wrong output")], recs
+        assert {r["bits"] for r in recs if r["kind"] == "auto" and r["us"]} == {4, 8}
+        if torch.cuda.get_device_capability() == (9, 0):
+            assert any(r["kind"] == 10 and r["us"] for r in recs)
+        for cands, auto, weights in seen:  # one candidate and the automatic choice of each bit width
+            for run in (cands[0][1], auto):
+                _, names = _kernel_names(lambda run=run: run(weights[1]))
+                assert sum("prologue" in n for n in names) == prologues, names
+
+
 def test_compiled_site_runs_one_prologue_for_its_consumers(rng):
     """q/k/v behind one SitePrologue, under torch.compile (CUDA graphs): one prologue kernel per
     call (fq.compile_passes merges the consumers' identical prologue calls), same outputs."""
