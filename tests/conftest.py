@@ -1,4 +1,7 @@
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -23,3 +26,14 @@ def rng():
     seed = int.from_bytes(os.urandom(4), "little")
     print(f"seed={seed}")
     return torch.Generator().manual_seed(seed)
+
+
+@pytest.fixture(scope="session")
+def kernels_check_build():
+    """`kernels/build.sh --check` (every kernel for sm_80, 86, 87, 89 and 90, no GPU needed), run once
+    per test session: (return code, log, the library it links)."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHON": sys.executable}
+    r = subprocess.run(["bash", str(root / "kernels" / "build.sh"), "--check"],
+                       cwd=root, env=env, capture_output=True, text=True, timeout=1200)
+    return r.returncode, r.stdout + r.stderr, root / "kernels" / "build" / "check" / "libfq_kernels.so"

@@ -15,6 +15,7 @@
 #include <mutex>
 #include <string>
 #include <tuple>
+#include <vector>
 
 #include "api.h"
 
@@ -112,8 +113,9 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4), 9 kind 1 with the lean stage
 // issue (per-thread copy pointers computed once; INT4 through the s8 MMA), 10 wgmma with the INT4
 // weights as the register operand (weight rows on wgmma's M side; INT4 only). Auto dispatch uses
-// kinds 1, 3 and, for INT4 above 64 tokens, 10; the others are chosen explicitly or by a dispatch
-// table until a sweep shows where they win (docs/kernels.md).
+// kinds 1, 3 and, for INT4 above 64 tokens and at wide outputs or long K below, 10 (auto_choice);
+// the others are chosen explicitly or by a dispatch table until a sweep shows where they win
+// (docs/kernels.md).
 // p0..p2: small-M (nt, wr, split), wgmma (wgm, wgn, bn), or for kind 10 (1, wgn, tokens per CTA);
 // p3: the wgmma kinds' split-K (0: none).
 // Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
@@ -192,32 +194,51 @@ fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
   return pick;
 }
 
-// INT4 above 64 tokens: kind 10, the weights as wgmma's register operand, with two consumer
-// warpgroups (128 weight rows) per CTA and the token tile (64, 128 or 256) of the fewest
-// tile-waves weighted by a per-tile efficiency; split-K as wgmma_auto's where the tiles fill at most
-// half a wave. From the H200 sweep of 2026-12-21 (results/bench/sweep-main-h200-2026-12-21.json,
-// 22 shapes at 256 and 1024 tokens; held out: the 7 of sweep-m167/-m712 of the same day with kind-10
-// records): two warpgroups were fastest at every shape; the rule's pick was the fastest kind-10
-// configuration at 26 of 29 (within 7% at the others) and took 0.90x the time of the kind-3 choice
-// below (geometric mean; 0.73x at pi0.5's 16384 x 2048; slower only at 1024 tokens of 2048 x 4096,
-// 1.06x, and 1024 x 8192, 1.12x, where kind 3's 128 x 256 tile wins, and 1.01x at 4096 x 1024).
+// Kind 10, the INT4 weights as wgmma's register operand, in the automatic choice (sm_90): above
+// 64 tokens always; at 64 tokens or fewer for outputs of 8192 or more, K of 16384 or more, and
+// outputs of 4096 or more above 32 tokens, where the H200 sweeps of 2026-12-21 found it ahead of
+// both small-M kernels' and kind 3's automatic choices (results/bench/sweep-main-h200-2026-12-21.json at
+// 16 and 64 tokens, sweep-m41-/sweep-m50-: 14 shapes, 0.67-0.95x their time, geometric mean 0.87x;
+// narrower outputs at short K stayed faster on the small-M kernels, by up to 1.36x).
+bool auto_takes_ra(int64_t M, int64_t N, int64_t K) {
+  return M > 64 || N >= 8192 || K >= 16384 || (M > 32 && N >= 4096);
+}
+
+// Kind 10's tile: two consumer warpgroups (128 weight rows) per CTA; at 64 tokens or fewer one token
+// tile of 16, 32, 48 or 64 that holds the batch; above, the token tile (64, 128 or 256, at most 63
+// token rows past the batch, as the sweeps time them) of the fewest tile-waves weighted by a
+// per-tile efficiency; split-K where the tiles fill at most half a wave and K >= 2048, the split
+// min(SMs / tiles, 4, chunks / 2) (8 for K >= 16384 at 64 tokens or fewer). Fitted on the H200
+// sweep of 2026-12-21 (sweep-main-h200-2026-12-21.json, 22 shapes at 256 and 1024 tokens; checked
+// on sweep-m167/-m712 of the same day, 9 shapes): two warpgroups were the fastest kind-10 tile at
+// every shape; above 64 tokens the rule's pick took 0.90x the time of the kind-3 choice below
+// (geometric mean of 31; 0.73x at pi0.5's 16384 x 2048; slower at 2048 x 4096 and 1024 x 8192 at
+// 1024 tokens, 1.06x and 1.12x, where kind 3's 128 x 256 tile wins, 2048 x 12288 at 167, 1.05x,
+// 2048 x 49152 at 167 and 4096 x 1024 at 256, 1.01x).
 fqk::WgmmaCfg wgmma_ra_auto(int64_t M, int64_t N, int64_t K, int sms) {
-  struct Cand { int bt; double eff; };
-  const Cand cands[] = {{64, 0.75}, {128, 1.0}, {256, 1.08}};
   const int64_t rows = (N + 127) / 128;
-  double best = 1e300;
   int bt = 64;
   int64_t tiles = 0;
-  for (const Cand& c : cands) {
-    const int64_t t = ((M + c.bt - 1) / c.bt) * rows;
-    const double cost = static_cast<double>((t + sms - 1) / sms) * c.bt / c.eff;
-    if (cost < best * 0.999) { best = cost; bt = c.bt; tiles = t; }
+  if (M <= 64) {
+    bt = M <= 16 ? 16 : (M <= 32 ? 32 : (M <= 48 ? 48 : 64));
+    tiles = rows;
+  } else {
+    struct Cand { int bt; double eff; };
+    const Cand cands[] = {{64, 0.75}, {128, 1.0}, {256, 1.08}};
+    double best = 1e300;
+    for (const Cand& c : cands) {
+      if (c.bt >= M + 64) continue;  // a whole idle 64-token block (never timed by the sweeps)
+      const int64_t t = ((M + c.bt - 1) / c.bt) * rows;
+      const double cost = static_cast<double>((t + sms - 1) / sms) * c.bt / c.eff;
+      if (cost < best * 0.999) { best = cost; bt = c.bt; tiles = t; }
+    }
   }
   fqk::WgmmaCfg c{1, 2, bt};
   c.ra = true;
   const int64_t kc = (K + 127) / 128;
   if (2 * tiles <= sms && K >= 2048) {
-    const int64_t split = std::min<int64_t>({sms / std::max<int64_t>(tiles, 1), 4, kc / 2});
+    const int64_t cap = M <= 64 && K >= 16384 ? 8 : 4;
+    const int64_t split = std::min<int64_t>({sms / std::max<int64_t>(tiles, 1), cap, kc / 2});
     if (split >= 2) c.split = static_cast<int>(split);
   }
   return c;
@@ -228,6 +249,24 @@ fqk::WgmmaCfg wgmma_ra_auto(int64_t M, int64_t N, int64_t K, int sms) {
 // unpack costs the wgmma consumers more than the tile saves).
 bool auto_takes_wgmma(int64_t M, int64_t N, int64_t K, int wbits) {
   return M > 64 || (M > 32 && (N > 4096 || (wbits == 8 && K < 12288)));
+}
+
+// The heuristic's choice (kind 0 where the dispatch table has no entry), as data: kind 1 (2 with
+// the native s4 MMA, sm_80-89) with `sk`, or kind 3 / 10 with `wg`. K is the padded K.
+struct AutoChoice { int kind = 1; fqk::SkinnyCfg sk{}; fqk::WgmmaCfg wg{1, 1, 64}; };
+AutoChoice auto_choice(int64_t M, int64_t N, int64_t K, int wbits, int sms, bool wgmma, bool native_s4) {
+  AutoChoice a;
+  if (wgmma && wbits == 4 && auto_takes_ra(M, N, K)) {
+    a.kind = 10;
+    a.wg = wgmma_ra_auto(M, N, K, sms);
+  } else if (wgmma && auto_takes_wgmma(M, N, K, wbits)) {
+    a.kind = 3;
+    a.wg = wgmma_auto(M, N, K, sms, wbits);
+  } else {
+    a.kind = native_s4 ? 2 : 1;
+    a.sk = skinny_auto(M, N, K, sms, wbits);
+  }
+  return a;
 }
 
 // The measured dispatch table (fq/kernel_tuning/*.json, installed by fq/kernels.py at load):
@@ -471,11 +510,9 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
                 name);
   };
   if (kind == 0) {
-    if (auto_takes_wgmma(M, N, Kp, wb) && wgmma_ok(codes)) {
-      wgmma(wb == 4 && M > 64 ? wgmma_ra_auto(M, N, Kp, sms) : wgmma_auto(M, N, Kp, sms, wb));
-    } else {
-      skinny(skinny_auto(M, N, Kp, sms, wb), native_s4);
-    }
+    const AutoChoice a = auto_choice(M, N, Kp, wb, sms, wgmma_ok(codes), native_s4);
+    if (a.kind == 3 || a.kind == 10) wgmma(a.wg);
+    else skinny(a.sk, a.kind == 2);
   } else if (kind == 1 || kind == 2 || kind == 9) {
     fqk::SkinnyCfg c = skinny_auto(M, N, Kp, sms, wb);
     if (p0 > 0) c.nt = static_cast<int>(p0);
@@ -601,6 +638,21 @@ Tensor w4a16_cfg(const Tensor& x, const Tensor& w, const Tensor& w_scale, const 
   return w4a16_impl(x, w, w_scale, bias, nt, split, wr, lean);
 }
 
+// fq::heuristic_config: what kind 0 takes where the dispatch table has no entry, without a device
+// (the SM count and whether wgmma runs are given): [kind, p0, p1, p2, split] as linear_cfg names a
+// configuration (small-M kinds 1/2: nt, wr, split, 0; wgmma kinds 3/10: wgm or 1, wgn, bn or tokens,
+// split or 0). For tests and tools on machines without a GPU.
+std::vector<int64_t> heuristic_config(int64_t wbits, int64_t M, int64_t K, int64_t N, int64_t sms, bool wgmma,
+                                      bool native_s4) {
+  TORCH_CHECK(wbits == 4 || wbits == 8, "fq::heuristic_config: wbits must be 4 or 8, got ", wbits);
+  TORCH_CHECK(M > 0 && K > 0 && N > 0 && sms > 0, "fq::heuristic_config: M, K, N and sms must be positive");
+  const AutoChoice a = auto_choice(M, N, padded_k(K), static_cast<int>(wbits), static_cast<int>(sms), wgmma,
+                                   native_s4 && wbits == 4);
+  if (a.kind == 3 || a.kind == 10)
+    return {a.kind, a.wg.wgm, a.wg.wgn, a.wg.bn, a.wg.split > 1 ? a.wg.split : 0};
+  return {a.kind, a.sk.nt, a.sk.wr, a.sk.split, 0};
+}
+
 std::string build_info() {
   const bool wg = fqk::wgmma_compiled();
   return std::string("archs=") + FQ_BUILD_ARCHS + ";wgmma=" + (wg ? "1" : "0");
@@ -621,6 +673,8 @@ TORCH_LIBRARY(fq, m) {
         "int lean=0) -> Tensor");
   m.def("build_info() -> str", &build_info);
   m.def("set_tuning(str device, int[] rows) -> int", &set_tuning);
+  m.def("heuristic_config(int wbits, int M, int K, int N, int sms, bool wgmma, bool native_s4=False) -> int[]",
+        &heuristic_config);
 }
 
 TORCH_LIBRARY_IMPL(fq, CUDA, m) {

@@ -794,12 +794,18 @@ def test_auto_wgmma_split_k(rng, bits, m, k, n, split, heuristic_dispatch, tmp_p
     (1024, 2048, 2048, 128, 1),
     (167, 6144, 2048, 64, 2),     # 48 tiles: split-K in two
     (100, 4096, 1024, 64, 4),     # 16 tiles: four
+    (167, 2048, 12288, 64, 1),    # no 256-token tile for 167 tokens
+    (16, 2048, 12288, 16, 1),     # at 64 tokens or fewer: wide outputs,
+    (16, 16384, 2048, 16, 8),     # long K (split 8),
+    (41, 1536, 4608, 48, 1),      # N >= 4096 above 32 tokens
+    (64, 2048, 4096, 64, 4),
 ])
-def test_auto_register_a_above_64_tokens(rng, m, k, n, bt, split, heuristic_dispatch, tmp_path):
-    """Above 64 tokens INT4 runs kind 10 (the register-A wgmma) with two consumer warpgroups, the
-    token tile of the fewest efficiency-weighted tile-waves and split-K where the tiles fill at most
-    half the machine (`wgmma_ra_auto`, docs/kernels.md, Dispatch); the grid (token tiles, 128-row
-    tiles, split) shows the choice, and the output has the reference's bits."""
+def test_auto_register_a_tiles(rng, m, k, n, bt, split, heuristic_dispatch, tmp_path):
+    """INT4 runs kind 10 (the register-A wgmma) above 64 tokens and at wide outputs or long K below
+    (`auto_takes_ra`), with two consumer warpgroups, the token tile of the fewest efficiency-weighted
+    tile-waves (one tile that holds the batch at 64 tokens or fewer) and split-K where the tiles fill
+    at most half the machine (`wgmma_ra_auto`, docs/kernels.md, Dispatch); the grid (token tiles,
+    128-row tiles, split) shows the choice, and the output has the reference's bits."""
     import re
     if torch.cuda.get_device_properties(DEV).multi_processor_count != 132:
         pytest.skip("the expected tiles are those of a 132-SM device")
