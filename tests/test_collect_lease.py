@@ -41,6 +41,10 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "policy" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
     (work / "policy" / "policy-pi05-h100-2026-12-18.json").write_text(
         json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234"}))
+    (work / "policy-reversed").mkdir()  # the same arms in the reverse order (lease.sh part "reversed")
+    (work / "policy-reversed" / "policy-pi05.log").write_text("pi05 rc=0\n")
+    (work / "policy-reversed" / "policy-pi05-h100-2026-12-18.json").write_text(
+        json.dumps({"policy": "pi05", "arms": {}, "commit": "abc1234", "arm_order": ["fq_w4a4", "compiled_bf16"]}))
     (work / "policy-guards").mkdir()  # the same run with tensor guards only (lease.sh part "guards")
     (work / "policy-guards" / "policy-pi05.log").write_text("pi05 rc=0\n")
     (work / "policy-guards" / "trace-pi05-fq_w4a4.json.gz").write_bytes(b"\x1f\x8b")
@@ -65,12 +69,14 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
                      "policy-groot_n17-stock_forwards-h100-2026-12-18.json", "policy-pi05-h100-2026-12-18-guards.json",
                      "policy-pi05-h100-2026-12-18.json",
                      "policy-pi05-h100-2026-12-18-guards.log", "policy-pi05-h100-2026-12-18.log",
+                     "policy-pi05-h100-2026-12-18-reversed.json", "policy-pi05-h100-2026-12-18-reversed.log",
                      "sweep-m41-h100-2026-12-18.json", "sweep-m41-h100-2026-12-18.log",
                      "sweep-w4a16-h100-2026-12-18.json",
                      "sweep-main-h100-2026-12-18.json", "sweep-main-h100-2026-12-18.log",
                      "trace-pi05-fq_w4a4-h100-2026-12-18-guards.json.gz",
                      "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json"])
     assert json.loads((out / "policy-pi05-h100-2026-12-18-guards.json").read_text())["guards"] == "tensors"
+    assert json.loads((out / "policy-pi05-h100-2026-12-18-reversed.json").read_text())["arm_order"][0] == "fq_w4a4"
     assert json.loads((out / "sweep-m41-h100-2026-12-18.json").read_text())["commit"] == "f00dbee"
     # a file that names its commit keeps it
     assert json.loads((out / "policy-pi05-h100-2026-12-18.json").read_text())["commit"] == "abc1234"

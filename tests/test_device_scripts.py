@@ -117,7 +117,8 @@ def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
 LEASE_STAND_INS = {
     "tune_dispatch.sh": 'echo "$PART_S $MS" >> "$OUT/sweeps"\n',
     "policy_bench.sh": 'mkdir -p "$OUT"; echo "$BUDGET_S $*" > "$OUT/policy-ran"; '
-                       'echo "${COMPILE_CACHE_OUT:-}" > "$OUT/cache-out"\n',
+                       'echo "${COMPILE_CACHE_OUT:-}" > "$OUT/cache-out"; echo "${ARMS:-}" > "$OUT/arms"; '
+                       'echo "${COMPILE_CACHE_IN:-}" > "$OUT/cache-in"\n',
 }
 
 
@@ -166,6 +167,21 @@ def test_a_lease_without_the_policies_sweeps_with_all_of_it(tmp_path):
     # the reserve can be named: 600 - 420 leaves 180 s, 30 s a part for both token counts
     stdout, sweeps, policy = _lease(tmp_path / "r", 600, PARTS="sweep policy", POLICIES="pi05", POLICY_RESERVE_S="420")
     assert sweeps[0] == "30 50 41" and policy is not None
+
+
+def test_the_reversed_part_runs_the_arms_again_in_the_reverse_order_on_warm_caches(tmp_path):
+    stdout, sweeps, policy = _lease(tmp_path, 600, PARTS="sweep policy reversed", POLICIES="pi05",
+                                    ARMS="eager_bf16,compiled_bf16,fq_w4a4")
+    work = tmp_path / "work"
+    assert (work / "policy" / "arms").read_text().strip() == "eager_bf16,compiled_bf16,fq_w4a4"
+    assert (work / "policy-reversed" / "arms").read_text().strip() == "fq_w4a4,compiled_bf16,eager_bf16"
+    # the second pass installs the caches the first one wrote (beside lease.tgz)
+    assert (work / "policy-reversed" / "cache-in").read_text().strip() == str(tmp_path / "out")
+    # the sweeps leave both passes their time: 600 - 200 (pi0.5) - 150 (its reversed pass) = 250 s,
+    # 41 s for each of the three parts of the two token counts (without the reversed pass: 80)
+    assert sweeps[0] == "41 50 41" and int((work / "policy-reversed" / "policy-ran").read_text().split()[0]) > 0
+    stdout, sweeps, policy = _lease(tmp_path / "n", 600, PARTS="sweep policy", POLICIES="pi05")
+    assert not (tmp_path / "n" / "work" / "policy-reversed").exists()
 
 
 def test_shipped_table_is_the_one_made_on_the_gpu_present(tmp_path):

@@ -557,6 +557,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     precision_before = torch.get_float32_matmul_precision()
     result["float32_matmul_precision"] = fp32_matmul
     result["compile_scope"] = compile_scope
+    result["arm_order"] = list(arms)  # arms are timed one after another, in this order
     _check_guards(guards)  # before any arm is built
     result["guards"] = guards
     result["engine_forwards"] = engine_forwards

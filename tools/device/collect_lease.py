@@ -127,10 +127,11 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
                     print(f"not shipped: no entry beats the heuristic on {dev} ({shipped.name} removed)")
         for j in sorted(work.glob("kernels-*.json")):
             put(j, j.name, json_commit=True)
-        # the policy runs: as the protocol says, (lease.sh part "guards") with tensor guards only, and
+        # the policy runs: as the protocol says, (part "reversed") its arms again in the reverse order,
+        # (lease.sh part "guards") with tensor guards only, and
         # (part "stock") with lerobot's own forwards (their JSON names say so already)
-        for sub, tag, json_tag in (("policy", "", ""), ("policy-guards", "-guards", "-guards"),
-                                   ("policy-stock", "-stock", "")):
+        for sub, tag, json_tag in (("policy", "", ""), ("policy-reversed", "-reversed", "-reversed"),
+                                   ("policy-guards", "-guards", "-guards"), ("policy-stock", "-stock", "")):
             for j in sorted((work / sub).glob("policy-*.json")):
                 put(j, f"{j.stem}{json_tag}.json", json_commit=True)
             for t in sorted((work / sub).glob("trace-*.json.gz")):  # Chrome traces of profiled calls

@@ -12,6 +12,7 @@
 #    POLICIES, default "groot_n17 pi05"). With "policy" in PARTS the sweeps leave the policies
 #    the time their arms took on 2026-12-14 (POLICY_RESERVE_S overrides it), so a short lease
 #    measures the policies with the heuristic dispatch rather than a table it has no time to use.
+#    (PARTS with "reversed": the same arms again in the reverse order, on the warm caches);
 # 4. (PARTS with "bench") the kernel benchmark's main table with that table installed;
 # 5. (PARTS with "guards") pi0.5's compiled BF16 and W4A4 arms with --guards tensors;
 # 6. (PARTS with "layout") GR00T's backbone layout forward on the GPU (tests/gpu/test_layout_forward.py);
@@ -75,6 +76,9 @@ policy_need() {
 }
 reserve=0
 [[ "$parts" == *" policy "* ]] && reserve="${POLICY_RESERVE_S:-$(policy_need)}"
+# the reversed pass on warm caches: about 150 s a policy (both pi0.5 arms took 94 s, GR00T's 86 s on
+# the H200 on 2026-12-21)
+[[ "$parts" == *" reversed "* && -z "${POLICY_RESERVE_S:-}" ]] && reserve=$(( reserve + 150 * $(wc -w <<<"$policies") ))
 sweep_left() { echo $(( $(left) - reserve )); }
 # token counts most needed first (pi0.5's expert, then GR00T's DiT); a short lease drops them from
 # the end until each of its sweep parts keeps 30 s
@@ -110,6 +114,14 @@ fi
 if [[ "$parts" == *" policy "* && $(left) -ge 120 ]]; then
   OUT="$WORK/policy" ARMS="${ARMS:-compiled_bf16,fq_w4a4}" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
     COMPILE_CACHE_OUT="$lease_out" tools/device/policy_bench.sh $policies
+fi
+# 3b. (PARTS with "reversed") the policies' arms once more in the reverse order, on the compile caches
+#     part 3 left warm, so the lease measures the order effect itself (docs/latency.md, 2026-12-21:
+#     the arm timed second moved by up to 3 ms on pi0.5); filed as policy-<policy>-...-reversed.json
+if [[ "$parts" == *" reversed "* && $(left) -ge 120 ]]; then
+  rev=$(tr ',' '\n' <<<"${ARMS:-compiled_bf16,fq_w4a4}" | tac | paste -sd, -)
+  OUT="$WORK/policy-reversed" ARMS="$rev" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 COMPILE_CACHE_IN="$lease_out" \
+    COMPILE_CACHE_OUT=/tmp/fq_cache_extra tools/device/policy_bench.sh $policies
 fi
 # 5. (PARTS with "guards", default) pi0.5's two arms again with Dynamo's tensor guards only: how much
 #    of the fq arm's time between and inside the compiled targets is the per-call re-check of the
