@@ -18,6 +18,7 @@
 # 6. (PARTS with "layout") GR00T's backbone layout forward on the GPU (tests/gpu/test_layout_forward.py);
 # 7. (PARTS with "stock") GR00T's compiled BF16 arm with lerobot's own backbone forward (--stock-forwards):
 #    the layout forward's A/B, beside part 3's GR00T record.
+# SWEEP_FLAGS (e.g. "--sweep-prologue": each configuration timed behind its prologue) go to every sweep.
 # PARTS (default "tests sweep policy guards layout") picks the parts, SWEEP_MS (default "50 41") the token counts
 # swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to
 # start from (the sweep merges into a copy of it).
@@ -98,7 +99,7 @@ fi
 # (PARTS with "mainsweep") every configuration at the main table's 256 and 1024 tokens, for the
 # automatic rules above 64 tokens (no table entry: the benchmark's M are not the policies')
 if [[ "$parts" == *" mainsweep "* && $(sweep_left) -ge 60 ]]; then
-  timeout $(( $(sweep_left) - 10 )) python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep --ms 256,1024 \
+  timeout $(( $(sweep_left) - 10 )) python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep --ms 256,1024 ${SWEEP_FLAGS:-} \
     --skip-kinds "$(cat "$WORK/skip_kinds" 2>/dev/null)" --out "$WORK/sweep-main" > "$WORK/sweep-main.log" 2>&1
   echo "main-shape sweep rc=$? at $(( $(date +%s) - t0 ))s"; grep '^sweep ' "$WORK/sweep-main.log"
 fi

@@ -8,7 +8,7 @@
 # per-record log lines keep what a cut-short run measured). Logs go to $OUT; SKIP_KINDS (kinds
 # the smoke run saw fault), PART_S (seconds per sweep, default 120) and MS (the token counts to
 # sweep, default "41 50 167 712"; the word w4a16 adds the W4A16 modulation GEMVs at 1-8 tokens)
-# may be set. The table is rewritten after every shape.
+# and SWEEP_FLAGS (more flags of the sweeps, e.g. --sweep-prologue) may be set. The table is rewritten after every shape.
 set -uo pipefail
 table="${1:?usage: tools/device/tune_dispatch.sh TABLE.json}"
 OUT="${OUT:-/tmp/fq_out}"
@@ -24,7 +24,7 @@ for s in "${sweeps[@]}"; do
   m="${s%% *}"; shapes="${s#* }"
   [[ " ${MS:-41 50 167 712} " == *" $m "* ]] || continue
   t0=$(date +%s)
-  timeout "${PART_S:-120}" python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep --tune-out "$table" \
+  timeout "${PART_S:-120}" python3 -m fq.bench kernels --no-rows --no-w4a16 --sweep --tune-out "$table" ${SWEEP_FLAGS:-} \
     --skip-kinds "${SKIP_KINDS:-}" --shapes "$shapes" --ms "$m" --out "$OUT/sweep-m$m" > "$OUT/sweep-m$m.log" 2>&1
   echo "sweep M=$m rc=$? $(( $(date +%s) - t0 ))s"
   grep '^sweep \|^tuned\|^dispatch table' "$OUT/sweep-m$m.log"
