@@ -258,3 +258,48 @@ def test_a_refused_table_leaves_every_device_as_it_was(tmp_path, fake_extension)
     assert fake_extension == held
     assert kernels.tuning_state()["entries"] == {DEV: 1, "NVIDIA H200": 1}
     assert kernels.install_tuning([]) == {} and all(not t for t in fake_extension.values())
+
+
+def test_tuning_under_heuristic_decides_against_today_s_choice():
+    """After a dispatch rule changed: where the sweep timed today's choice, its time replaces the
+    sweep's "auto" record; where it did not, nothing is decided (a table keeps its entry)."""
+    sweep = [
+        # the old heuristic took 9.0 us; today's choice (kind 10) was timed at 6.0, kind 3 at 5.0
+        _rec(10, 6.0, p=(1, 2, 48)), _rec(3, 5.0, p=(1, 1, 64), split=4), _rec("auto", 9.0),
+        # today's choice is the fastest (within min_gain of kind 1): decided, no entry
+        _rec(10, 4.0, p=(1, 2, 48), N=6144), _rec(1, 3.95, N=6144), _rec("auto", 9.0, N=6144),
+        # today's choice (unsplit kind 3) was timed with split 1, which is no split
+        _rec(3, 8.0, p=(1, 1, 64), split=1, N=4608), _rec(1, 5.0, N=4608), _rec("auto", 8.1, N=4608),
+        # today's choice was never timed: undecided
+        _rec(1, 1.0, K=6144), _rec("auto", 9.0, K=6144),
+        # W4A16 (bits 16): left to the W4A16 sweeps
+        _rec(1, 1.0, bits=16), _rec("auto", 9.0, bits=16),
+    ]
+    asked = []
+
+    def heuristic(bits, M, K, N):
+        asked.append((bits, M, K, N))
+        return (3, [1, 1, 64], 0) if N == 4608 else (10, [1, 2, 48], 0)
+    entries, decided = kb.tuning_under_heuristic(sweep, heuristic, min_gain=0.03)
+    assert decided == [[4, 41, 1536, 1536], [4, 41, 1536, 4608], [4, 41, 1536, 6144]]
+    assert [(e["N"], e["kind"], e["us"], e["auto_us"]) for e in entries] == [(1536, 3, 5.0, 6.0), (4608, 1, 5.0, 8.0)]
+    assert all(b in (4, 8) for b, *_ in asked)
+
+
+def test_retune_table_takes_each_shape_from_its_newest_sweep(tmp_path):
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("retune_table", kb.REPO / "tools" / "device" / "retune_table.py")
+    rt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rt)
+    old = tmp_path / "old.json"
+    new = tmp_path / "new.json"
+    old.write_text(json.dumps({"device": DEV, "date": "2026-12-19", "sms": 132,
+                               "sweep": [_rec(1, 9.0), _rec("auto", 9.0), _rec(1, 7.0, N=6144)]}))
+    new.write_text(json.dumps({"device": DEV, "date": "2026-12-21", "sms": 132, "sweep": [_rec(1, 5.0)]}))
+    recs, sms = rt.newest_records([new, old], DEV)  # the dates decide, not the order given
+    assert sms == 132
+    assert sorted((r["N"], r["kind"], r["us"]) for r in recs) == [(1536, 1, 5.0), (6144, 1, 7.0)]
+    other = tmp_path / "other.json"
+    other.write_text(json.dumps({"device": "NVIDIA A100-SXM4-80GB", "sms": 108, "sweep": []}))
+    with pytest.raises(ValueError, match="other.json"):
+        rt.newest_records([new, other], DEV)

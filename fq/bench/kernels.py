@@ -421,6 +421,33 @@ def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03) -> list[dict]:
     return out
 
 
+def tuning_under_heuristic(sweep: list[dict], heuristic, min_gain: float = 0.03) -> tuple[list[dict], list[list[int]]]:
+    """:func:`tuning_from_sweep` against the automatic choice the kernels make now rather than the
+    one the sweep ran beside (a dispatch rule changed since): ``heuristic(bits, M, K, N)`` gives
+    today's choice as ``(kind, p, split)`` (``fq::heuristic_config``), and where the sweep timed
+    that configuration its time stands in for the sweep's "auto" record. A key where it did not
+    (or a W4A16 key, bits 16) stays undecided: not in the returned keys, so a table merging the
+    result (:func:`write_tuning` with ``swept=``) keeps its entry there. Returns (entries, keys
+    decided)."""
+    entries, decided = [], []
+    for (bits, M, K, N), (_, timed) in sorted(_decided(sweep).items()):
+        if bits not in (4, 8):
+            continue
+        kind, p, split = heuristic(bits, M, K, N)
+        unsplit = lambda s: s if s and s > 1 else 0  # noqa: E731 - a split of 1 is no split
+        now = next((r["us"] for r in timed if r["kind"] == kind and list(r["p"]) == list(p)
+                    and unsplit(r.get("split")) == unsplit(split)), None)
+        if now is None:
+            continue
+        decided.append([bits, M, K, N])
+        best = min(timed, key=lambda r: r["us"])
+        if best["us"] < now * (1.0 - min_gain):
+            entries.append({"bits": bits, "M": M, "K": K, "N": N, "kind": best["kind"], "p": list(best["p"]),
+                            "split": best.get("split", 0), "us": round(best["us"], 3), "auto_us": round(now, 3),
+                            "shape": best["shape"]})
+    return entries, decided
+
+
 def _decided(sweep: list[dict]) -> dict[tuple, tuple[float, list[dict]]]:
     """(bits, M, K, N) -> (the heuristic's time, the timed correct configurations) wherever a sweep
     timed both, i.e. where it can say whether an entry should exist."""
