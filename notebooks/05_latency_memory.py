@@ -45,6 +45,7 @@ import copy
 import dataclasses
 import glob
 import json
+import math
 import re
 from pathlib import Path
 
@@ -179,15 +180,32 @@ for f, doc in docs:
 if bench_rows:
     print(f"{len(bench_files)} recorded benchmark file(s); torch.compile BF16 stands in for the float TensorRT engine")
     bench = pd.DataFrame(bench_rows)
+    # The recorded ratio: over the protocol runs of the newest run's day and commit (a lease with
+    # part "reversed" times the arms in both orders, and the order moves the ratio by several per
+    # cent), the geometric mean of each run's W4A4 / compiled BF16 speedup; each run is listed
+    run_key = lambda d: (d.get("policy"), d.get("device"), d.get("size"), d.get("date"), d.get("commit"))  # noqa: E731
+    order_rows = []
     for _, doc in latest.values():
         pol, dev = doc.get("policy"), doc.get("device")
-        sp = doc.get("arms", {}).get("fq_w4a4", {}).get("speedup_vs_compiled")
-        if sp is not None and sp == sp:
+        runs = [(f, d) for f, d in docs if protocol_run(d) and run_key(d) == run_key(doc)]
+        sps = [(f, d, d.get("arms", {}).get("fq_w4a4", {}).get("speedup_vs_compiled")) for f, d in runs]
+        sps = [(f, d, sp) for f, d, sp in sps if sp is not None and sp == sp and sp > 0]
+        for f, d, sp in sps:
+            order = d.get("arm_order") or list(d.get("arms", {}))
+            order_rows.append({"policy": pol, "device": dev, "date": d.get("date"), "commit": d.get("commit"),
+                               "file": f.name, "timed first": order[0] if order else None,
+                               "W4A4 x compiled BF16": sp})
+        if sps:
+            sp = math.exp(sum(math.log(v) for _, _, v in sps) / len(sps))
             report.record_analogue(f"latency.{pol}.{str(dev).replace(' ', '_')}.w4a4_over_compiled_bf16", sp,
                                    model=f"{pol} (random weights) on {dev}",
                                    claim_id="fig_latency.w4a4_speedup_over_trt.desktop.max",
-                                   note="FQ W4A4 over torch.compile BF16 (the paper: over float TensorRT)")
+                                   note="FQ W4A4 over torch.compile BF16 (the paper: over float TensorRT); "
+                                        f"geometric mean of {len(sps)} run(s) of one day and commit")
     display(bench)
+    if order_rows:
+        print("the newest day's runs per policy and device, whose geometric mean is recorded:")
+        display(pd.DataFrame(order_rows))
 else:
     print("not run here: no GPU benchmark results under results/bench (the gpu tier runs `python -m fq.bench policy`)")
 lat = pd.DataFrame(paper_lat + here_lat)
