@@ -407,12 +407,13 @@ def run_sweep_w4a16(shapes=None, log=print):
     return out
 
 
-def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03) -> list[dict]:
+def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03, heuristic=None) -> list[dict]:
     """Dispatch-table entries (:func:`fq.kernels.read_tuning`'s format) from a sweep: for each
     (bits, M, K, N) the fastest explicit configuration, kept where it beats the heuristic choice
-    ("auto", timed in the same run) by more than ``min_gain``; elsewhere the heuristic stays."""
+    ("auto", timed in the same run; or, with ``heuristic``, today's choice: :func:`_decided`) by
+    more than ``min_gain``; elsewhere the heuristic stays."""
     out = []
-    for (bits, M, K, N), (auto, timed) in sorted(_decided(sweep).items()):
+    for (bits, M, K, N), (auto, timed) in sorted(_decided(sweep, heuristic).items()):
         best = min(timed, key=lambda r: r["us"])
         if best["us"] < auto * (1.0 - min_gain):
             out.append({"bits": bits, "M": M, "K": K, "N": N, "kind": best["kind"], "p": list(best["p"]),
@@ -422,51 +423,46 @@ def tuning_from_sweep(sweep: list[dict], min_gain: float = 0.03) -> list[dict]:
 
 
 def tuning_under_heuristic(sweep: list[dict], heuristic, min_gain: float = 0.03) -> tuple[list[dict], list[list[int]]]:
-    """:func:`tuning_from_sweep` against the automatic choice the kernels make now rather than the
-    one the sweep ran beside (a dispatch rule changed since): ``heuristic(bits, M, K, N)`` gives
-    today's choice as ``(kind, p, split)`` (``fq::heuristic_config``), and where the sweep timed
-    that configuration its time stands in for the sweep's "auto" record. A key where it did not
-    (or a W4A16 key, bits 16) stays undecided: not in the returned keys, so a table merging the
-    result (:func:`write_tuning` with ``swept=``) keeps its entry there. Returns (entries, keys
-    decided)."""
-    entries, decided = [], []
-    for (bits, M, K, N), (_, timed) in sorted(_decided(sweep).items()):
-        if bits not in (4, 8):
-            continue
-        kind, p, split = heuristic(bits, M, K, N)
-        unsplit = lambda s: s if s and s > 1 else 0  # noqa: E731 - a split of 1 is no split
-        now = next((r["us"] for r in timed if r["kind"] == kind and list(r["p"]) == list(p)
-                    and unsplit(r.get("split")) == unsplit(split)), None)
-        if now is None:
-            continue
-        decided.append([bits, M, K, N])
-        best = min(timed, key=lambda r: r["us"])
-        if best["us"] < now * (1.0 - min_gain):
-            entries.append({"bits": bits, "M": M, "K": K, "N": N, "kind": best["kind"], "p": list(best["p"]),
-                            "split": best.get("split", 0), "us": round(best["us"], 3), "auto_us": round(now, 3),
-                            "shape": best["shape"]})
-    return entries, decided
+    """:func:`tuning_from_sweep` and :func:`swept_keys` against the automatic choice the kernels
+    make now rather than the one the sweep ran beside (a dispatch rule changed since):
+    ``heuristic(bits, M, K, N)`` gives today's choice as ``(kind, p, split)``
+    (``fq::heuristic_config``). Returns (entries, keys decided)."""
+    return tuning_from_sweep(sweep, min_gain, heuristic), swept_keys(sweep, heuristic)
 
 
-def _decided(sweep: list[dict]) -> dict[tuple, tuple[float, list[dict]]]:
+def _unsplit(split) -> int:
+    return split if split and split > 1 else 0  # a split of 1 is no split
+
+
+def _decided(sweep: list[dict], heuristic=None) -> dict[tuple, tuple[float, list[dict]]]:
     """(bits, M, K, N) -> (the heuristic's time, the timed correct configurations) wherever a sweep
-    timed both, i.e. where it can say whether an entry should exist."""
+    timed both, i.e. where it can say whether an entry should exist. The heuristic's time is its
+    "auto" record; with ``heuristic`` (``(bits, M, K, N) -> (kind, p, split)``, today's choice), the
+    time of that configuration's record instead: a key where the sweep did not time it, or a
+    W4A16 key (bits 16), is then undecided, so a table merging the result keeps its entry there."""
     groups: dict[tuple, list[dict]] = {}
     for r in sweep:
         groups.setdefault((r["bits"], r["M"], r["K"], r["N"]), []).append(r)
     out = {}
     for k, recs in groups.items():
-        auto = next((r["us"] for r in recs if r["kind"] == "auto" and r.get("us")), None)
         timed = [r for r in recs if r["kind"] != "auto" and r.get("us") and not r.get("err")]
+        if heuristic is None:
+            auto = next((r["us"] for r in recs if r["kind"] == "auto" and r.get("us")), None)
+        elif k[0] not in (4, 8):
+            auto = None
+        else:
+            kind, p, split = heuristic(*k)
+            auto = next((r["us"] for r in timed if r["kind"] == kind and list(r["p"]) == list(p)
+                         and _unsplit(r.get("split")) == _unsplit(split)), None)
         if auto is not None and timed:
             out[k] = (auto, timed)
     return out
 
 
-def swept_keys(sweep: list[dict]) -> list[list[int]]:
+def swept_keys(sweep: list[dict], heuristic=None) -> list[list[int]]:
     """The (bits, M, K, N) a sweep decided (:func:`tuning_from_sweep` kept an entry or found the
     heuristic as fast): a table merging this sweep drops its older entries there that did not win."""
-    return [list(k) for k in sorted(_decided(sweep))]
+    return [list(k) for k in sorted(_decided(sweep, heuristic))]
 
 
 def sweep_summary(sweep: list[dict]) -> list[dict]:
