@@ -48,8 +48,11 @@ if [[ "$mode" == bench || "$mode" == all ]]; then
   grep -v '^{' "$OUT/bench.log" | grep -v "^sweep" | tail -75
 fi
 if [[ "$mode" == profile || "$mode" == all ]]; then
-  timeout 240 ncu --section SpeedOfLight --section MemoryWorkloadAnalysis --section Occupancy --section LaunchStats \
-    --section WarpStateStats -k "regex:skinny|wgmma|prologue" "$PYTHON" kernels/tools/profile_kernels.py \
-    > "$OUT/ncu.txt" 2>&1
-  grep -E "skinny_kernel|wgmma_kernel|prologue_kernel|DRAM Throughput|Memory Throughput|Duration|Achieved Occupancy|Compute \(SM\)|L2 Hit|Registers Per|Block Limit" "$OUT/ncu.txt" | cut -c1-150 | head -80
+  # clocks as they are (METHOD.md); the cuBLAS kernels of the same shapes beside the fq ones
+  timeout 240 ncu --clock-control none --section SpeedOfLight --section ComputeWorkloadAnalysis \
+    --section MemoryWorkloadAnalysis --section Occupancy --section LaunchStats --section WarpStateStats \
+    --section SchedulerStats -k "regex:skinny|wgmma|prologue|gemm|xmma|cutlass|sm90" \
+    "$PYTHON" kernels/tools/profile_kernels.py > "$OUT/ncu.txt" 2>&1
+  grep -E "^case|^cublas|  [a-z_0-9]*(kernel|gemm|xmma|cutlass)|Duration|DRAM Throughput|L2 Cache Throughput|Compute \(SM\) Throughput|Achieved Occupancy|Registers Per|Issue Slots Busy|No Eligible" \
+    "$OUT/ncu.txt" | cut -c1-160 | head -200
 fi

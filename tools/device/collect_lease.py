@@ -138,7 +138,7 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
                 put(t, f"{t.name[:-len('.json.gz')]}-{slug}-{date}{tag}.json.gz")
             for log in sorted((work / sub).glob("policy-*.log")):
                 put(log, f"{log.stem}-{slug}-{date}{tag}.log")
-        for log in ("bench.log", "smoke.log"):
+        for log in ("bench.log", "smoke.log", "ncu.txt"):  # ncu.txt: device_session.sh profile
             if (work / log).is_file():
                 put(work / log, f"{Path(log).stem}-{slug}-{date}.log")
     # the policies' compile caches (fq.bench policy --compile-cache) come back beside the archive,
