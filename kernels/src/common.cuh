@@ -47,6 +47,9 @@ FQ_DEV uint4 lds128(uint32_t addr) {
   asm volatile("ld.shared.v4.u32 {%0,%1,%2,%3}, [%4];\n" : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w) : "r"(addr));
   return v;
 }
+FQ_DEV void sts32(uint32_t addr, float v) {
+  asm volatile("st.shared.f32 [%0], %1;\n" ::"r"(addr), "f"(v) : "memory");
+}
 FQ_DEV void sts128(uint32_t addr, uint32_t a, uint32_t b, uint32_t c, uint32_t d) {
   asm volatile("st.shared.v4.u32 [%0], {%1,%2,%3,%4};\n" ::"r"(addr), "r"(a), "r"(b), "r"(c), "r"(d) : "memory");
 }
@@ -151,6 +154,24 @@ FQ_DEV void store2(void* out, int dt, size_t idx, float v0, float v1) {
     *reinterpret_cast<__half2*>(reinterpret_cast<__half*>(out) + idx) = __floats2half2_rn(v0, v1);
   } else {
     *reinterpret_cast<float2*>(reinterpret_cast<float*>(out) + idx) = make_float2(v0, v1);
+  }
+}
+// Four consecutive outputs (idx a multiple of 4, 16-byte aligned rows).
+FQ_DEV void store4(void* out, int dt, size_t idx, float v0, float v1, float v2, float v3) {
+  if (dt == OUT_F32) {
+    *reinterpret_cast<float4*>(reinterpret_cast<float*>(out) + idx) = make_float4(v0, v1, v2, v3);
+  } else {
+    uint32_t u[2];
+    if (dt == OUT_BF16) {
+      __nv_bfloat162 h0 = __floats2bfloat162_rn(v0, v1), h1 = __floats2bfloat162_rn(v2, v3);
+      u[0] = *reinterpret_cast<uint32_t*>(&h0);
+      u[1] = *reinterpret_cast<uint32_t*>(&h1);
+    } else {
+      __half2 h0 = __floats2half2_rn(v0, v1), h1 = __floats2half2_rn(v2, v3);
+      u[0] = *reinterpret_cast<uint32_t*>(&h0);
+      u[1] = *reinterpret_cast<uint32_t*>(&h1);
+    }
+    *reinterpret_cast<uint2*>(reinterpret_cast<char*>(out) + idx * 2) = make_uint2(u[0], u[1]);
   }
 }
 // Eight consecutive outputs (idx a multiple of 8, 16-byte aligned rows).

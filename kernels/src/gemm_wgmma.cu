@@ -524,6 +524,11 @@ struct RaTr {
   static constexpr int BAR_BYTES = 2 * STAGES * 8;    // full[STAGES], empty[STAGES]
   static constexpr int SMEM = STAGES * STAGE + 1024 + BAR_BYTES;
   static constexpr int ACC = BT / 2;
+  // Epilogue staging in the drained ring: float32 [token][row] per consumer warpgroup, 68 floats
+  // a token (64 rows + 4: the four token pairs of a quad's stores land in different banks).
+  static constexpr int EPI_LD = 68;
+  static constexpr int EPI_BYTES = BT * EPI_LD * 4;
+  static_assert(NC * EPI_BYTES <= STAGES * STAGE, "the epilogue tile fits the ring");
 };
 
 // This thread's A fragment registers {row g, row g + 8} x {k 4t.., k 16 + 4t..} of one k32 step
@@ -661,8 +666,16 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     }
     pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
 
-    // ---- epilogue: acc[4j + e] = (row n, token 8j + 2t + e), acc[4j + 2 + e] = (row n + 8, same)
-    const int n = n0 + c * 64 + warp_in_wg * 16 + g8;
+    // ---- epilogue: acc[4j + e] = (row n, token 8j + 2t + e), acc[4j + 2 + e] = (row n + 8, same).
+    // Through shared memory, so that the stores to `out` [M, N] are whole pieces of token rows:
+    // written directly, a warp's store held 2-byte outputs of four token rows (16 bytes each).
+    // Every consumer's wgmmas have retired once both warpgroups pass barrier 3, so the ring is
+    // free; warpgroup c stages its 64 rows x BT tokens at c * EPI_BYTES, each value epi_int of
+    // its sum as before (the same float32, rounded to the output type by the same conversion).
+    named_bar_sync(3, C::CTH);
+    const uint32_t stg = base + c * C::EPI_BYTES;
+    const int r = warp_in_wg * 16 + g8;  // this thread's rows r, r + 8 of the warpgroup's 64
+    const int n = n0 + c * 64 + r;
     const bool nok0 = n < N, nok1 = n + 8 < N;
     const bool has_bias = g.bias != nullptr;
     const float s0 = nok0 ? g.w_scale[n] : 0.f, s1 = nok1 ? g.w_scale[n + 8] : 0.f;
@@ -671,12 +684,29 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     for (int j = 0; j < BT / 8; ++j) {
 #pragma unroll
       for (int e = 0; e < 2; ++e) {
-        const int m = m0 + 8 * j + 2 * t4 + e;
-        if (m >= M) continue;
-        const float d = g.delta[m];
-        const size_t o = static_cast<size_t>(m) * N + n;
-        if (nok0) store1(g.out, g.out_dtype, o, epi_int(acc[4 * j + e] >> 4, d, s0, b0, has_bias));
-        if (nok1) store1(g.out, g.out_dtype, o + 8, epi_int(acc[4 * j + 2 + e] >> 4, d, s1, b1, has_bias));
+        const int t = 8 * j + 2 * t4 + e;
+        const float d = (m0 + t < M) ? g.delta[m0 + t] : 0.f;  // tokens past M are never stored
+        const uint32_t at = stg + static_cast<uint32_t>(t * C::EPI_LD + r) * 4u;
+        sts32(at, epi_int(acc[4 * j + e] >> 4, d, s0, b0, has_bias));
+        sts32(at + 32u, epi_int(acc[4 * j + 2 + e] >> 4, d, s1, b1, has_bias));
+      }
+    }
+    named_bar_sync(4 + c, 128);  // this warpgroup's tile is staged
+    // 16 threads per token row, four consecutive outputs each: a warp stores two token rows of
+    // 64 outputs (128 contiguous bytes of bf16 each).
+    const int ct = tid & 127, q = ct & 15;
+    const int nq = n0 + c * 64 + 4 * q;
+    const bool vec = (N % 4 == 0) && (reinterpret_cast<uintptr_t>(g.out) % 16 == 0) && nq + 4 <= N;
+    for (int t = ct >> 4; t < BT && m0 + t < M; t += 8) {
+      const uint4 v = lds128(stg + static_cast<uint32_t>(t * C::EPI_LD + 4 * q) * 4u);
+      const float y[4] = {__uint_as_float(v.x), __uint_as_float(v.y), __uint_as_float(v.z), __uint_as_float(v.w)};
+      const size_t o = static_cast<size_t>(m0 + t) * N + nq;
+      if (vec) {
+        store4(g.out, g.out_dtype, o, y[0], y[1], y[2], y[3]);
+      } else {
+#pragma unroll
+        for (int i = 0; i < 4; ++i)
+          if (nq + i < N) store1(g.out, g.out_dtype, o + i, y[i]);
       }
     }
   }
