@@ -167,6 +167,11 @@ struct WTr {
   // full[STAGES], empty[STAGES], ufull[UST], uempty[UST]
   static constexpr int BAR_BYTES = (2 * STAGES + 2 * UST) * 8;
   static constexpr int SMEM = STAGES * STAGE + UST * WUN_BYTES + 1024 + BAR_BYTES;  // + alignment slack
+  // Epilogue staging in the drained rings: float32 [token][weight row] per consumer warpgroup,
+  // BN + 8 floats a token (a quad's pairs of a warp's 8-byte stores land in different banks).
+  static constexpr int EPI_LD = BN + 8;
+  static constexpr int EPI_BYTES = 64 * EPI_LD * 4;
+  static_assert(NC * EPI_BYTES <= STAGES * STAGE + UST * WUN_BYTES, "the epilogue tile fits the rings");
 };
 
 template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
@@ -351,36 +356,52 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
     }
     pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
 
-    // ---- epilogue ----------------------------------------------------------------------------
+    // ---- epilogue: acc[4j + e] = (token g, row 8j + 2t + e), acc[4j + 2 + e] = (token g + 8, same).
+    // Through shared memory, so that the stores to `out` [M, N] are whole 16-byte pieces of token
+    // rows (written directly, a warp's store held 4-byte pairs of eight token rows). Every
+    // consumer's wgmmas have retired once all pass barrier 3 (and every copy and unpack they
+    // waited for has landed), so the rings are free; consumer c stages its 64 tokens x BN rows at
+    // c * EPI_BYTES, each value epi_int of its sum as before (the same float32, rounded to the
+    // output type by the same conversion).
+    named_bar_sync(3, C::CTH);
     const int g8 = lane >> 2, t4 = lane & 3;
-    const int mr = m0 + cm * 64 + warp_in_wg * 16 + g8;
-    const bool r0ok = mr < M, r1ok = (mr + 8) < M;
-    const float d0 = r0ok ? g.delta[mr] : 0.f;
-    const float d1 = r1ok ? g.delta[mr + 8] : 0.f;
+    const uint32_t stg = base + c * C::EPI_BYTES;
+    const int tr = warp_in_wg * 16 + g8;  // this thread's tokens tr, tr + 8 of the warpgroup's 64
+    const int mr = m0 + cm * 64 + tr;
+    const float d0 = mr < M ? g.delta[mr] : 0.f;  // tokens past M are never stored
+    const float d1 = mr + 8 < M ? g.delta[mr + 8] : 0.f;
     const bool has_bias = g.bias != nullptr;
-    const bool pair_ok = (N % 2 == 0) && ((reinterpret_cast<uintptr_t>(g.out) & 7) == 0);
     constexpr int SH = (WBITS == 4) ? 4 : 0;
     const int nb = n0 + cn * BN;
 #pragma unroll
     for (int j = 0; j < BN / 8; ++j) {
       const int n = nb + 8 * j + 2 * t4;
-      if (n >= N) continue;
-      const bool n1ok = (n + 1) < N;
-      const float s0 = g.w_scale[n], s1 = n1ok ? g.w_scale[n + 1] : 0.f;
-      const float b0 = has_bias ? g.bias[n] : 0.f, b1 = (has_bias && n1ok) ? g.bias[n + 1] : 0.f;
-      const float y00 = epi_int(acc[4 * j + 0] >> SH, d0, s0, b0, has_bias);
-      const float y01 = epi_int(acc[4 * j + 1] >> SH, d0, s1, b1, has_bias);
-      const float y10 = epi_int(acc[4 * j + 2] >> SH, d1, s0, b0, has_bias);
-      const float y11 = epi_int(acc[4 * j + 3] >> SH, d1, s1, b1, has_bias);
-      if (r0ok) {
-        const size_t o = static_cast<size_t>(mr) * N + n;
-        if (pair_ok && n1ok) store2(g.out, g.out_dtype, o, y00, y01);
-        else { store1(g.out, g.out_dtype, o, y00); if (n1ok) store1(g.out, g.out_dtype, o + 1, y01); }
-      }
-      if (r1ok) {
-        const size_t o = static_cast<size_t>(mr + 8) * N + n;
-        if (pair_ok && n1ok) store2(g.out, g.out_dtype, o, y10, y11);
-        else { store1(g.out, g.out_dtype, o, y10); if (n1ok) store1(g.out, g.out_dtype, o + 1, y11); }
+      const bool n0ok = n < N, n1ok = n + 1 < N;
+      const float s0 = n0ok ? g.w_scale[n] : 0.f, s1 = n1ok ? g.w_scale[n + 1] : 0.f;
+      const float b0 = (has_bias && n0ok) ? g.bias[n] : 0.f, b1 = (has_bias && n1ok) ? g.bias[n + 1] : 0.f;
+      const uint32_t at = stg + static_cast<uint32_t>(tr * C::EPI_LD + 8 * j + 2 * t4) * 4u;
+      asm volatile("st.shared.v2.f32 [%0], {%1, %2};\n" ::"r"(at), "f"(epi_int(acc[4 * j] >> SH, d0, s0, b0, has_bias)),
+                   "f"(epi_int(acc[4 * j + 1] >> SH, d0, s1, b1, has_bias)) : "memory");
+      asm volatile("st.shared.v2.f32 [%0], {%1, %2};\n" ::"r"(at + 8u * C::EPI_LD * 4u),
+                   "f"(epi_int(acc[4 * j + 2] >> SH, d1, s0, b0, has_bias)),
+                   "f"(epi_int(acc[4 * j + 3] >> SH, d1, s1, b1, has_bias)) : "memory");
+    }
+    named_bar_sync(4 + c, 128);  // this warpgroup's tile is staged
+    // BN / 4 threads per token row, four consecutive outputs each
+    constexpr int TPR = BN / 4;
+    const int ct = tid & 127, q = ct % TPR;
+    const int nq = nb + 4 * q;
+    const bool vec = (N % 4 == 0) && (reinterpret_cast<uintptr_t>(g.out) % 16 == 0) && nq + 4 <= N;
+    for (int t = ct / TPR; t < 64 && m0 + cm * 64 + t < M; t += 128 / TPR) {
+      const uint4 v = lds128(stg + static_cast<uint32_t>(t * C::EPI_LD + 4 * q) * 4u);
+      const float y[4] = {__uint_as_float(v.x), __uint_as_float(v.y), __uint_as_float(v.z), __uint_as_float(v.w)};
+      const size_t o = static_cast<size_t>(m0 + cm * 64 + t) * N + nq;
+      if (vec) {
+        store4(g.out, g.out_dtype, o, y[0], y[1], y[2], y[3]);
+      } else {
+#pragma unroll
+        for (int i = 0; i < 4; ++i)
+          if (nq + i < N) store1(g.out, g.out_dtype, o + i, y[i]);
       }
     }
   }

@@ -254,6 +254,12 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
         _check_linear(y, a, delta, w, s, b, torch.float32)
         if bits == 4 and 7 not in SKIP_KINDS:  # kind 7: INT4 unpacked by the producer warpgroup's warps
             _check_linear(_cfg(a, delta, wq, s, b, bits, 7, wgm, wgn, bn), a, delta, w, s, b, torch.float32)
+    # 16-bit outputs (the staged epilogue's 4-output stores, and N % 4 != 0 its 1-output ones), no bias
+    for n in (136, 30):
+        a, delta, w, wq, s, b = _gemm_inputs(rng, 77, 512, n, bits, with_bias=False)
+        for dt in (torch.bfloat16, torch.float16):
+            y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None, bits, 3, wgm, wgn, bn, dt, 0)
+            _check_linear(y, a, delta, w, s, None, dt)
 
 
 @pytest.mark.parametrize("bits,kind", [(4, 3), (4, 7), (8, 3)])
@@ -290,10 +296,11 @@ def test_wgmma_register_a_paths(rng, wgn, bt):
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
         _check_linear(_cfg(a, delta, wq, s, b, 4, 10, 1, wgn, bt), a, delta, w, s, b, torch.float32)
     # other output dtypes and no bias: one rounding of the float32 result
-    a, delta, w, wq, s, b = _gemm_inputs(rng, 77, 512, 136, 4, with_bias=False)
-    for dt in (torch.bfloat16, torch.float16):
-        y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None, 4, 10, 1, wgn, bt, dt, 0)
-        _check_linear(y, a, delta, w, s, None, dt)
+    for n in (136, 30):  # the staged epilogue's 4-output stores, and (N % 4 != 0) its 1-output ones
+        a, delta, w, wq, s, b = _gemm_inputs(rng, 77, 512, n, 4, with_bias=False)
+        for dt in (torch.bfloat16, torch.float16):
+            y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None, 4, 10, 1, wgn, bt, dt, 0)
+            _check_linear(y, a, delta, w, s, None, dt)
 
 
 @pytest.mark.parametrize("wgn,bt", [(1, 16), (2, 48), (1, 64), (2, 64), (1, 128), (2, 128)])
