@@ -143,6 +143,65 @@ FQ_DEV void unpack_int4_tile(uint32_t src0, uint32_t dst0, int first, int rows, 
   }
 }
 
+// Split-K fix-up of both wgmma kernels, called by every consumer thread (ct = its index among
+// the CTH consumers) once its accumulators are final: each CTA of a tile stores its ACC
+// accumulators to the workspace in register order (16-byte pieces, consecutive consumer threads
+// adjacent) and takes a ticket; the last CTA of the tile adds the others' partials to its own
+// registers (integer sums: exact in any order) and resets the ticket for the next launch.
+// Returns whether this CTA is that last one, the one that runs the epilogue.
+template <int ACC, int CTH>
+FQ_DEV bool split_k_reduce(int (&acc)[ACC], int* ws, int* ctr, int split, int rank, int ct, int& s_last) {
+  constexpr int R4 = ACC / 4;  // int4 pieces per thread
+  const size_t tile = static_cast<size_t>(blockIdx.y) * gridDim.x + blockIdx.x;
+  int4* wt = reinterpret_cast<int4*>(ws) + tile * split * (R4 * CTH);
+  int4* mine = wt + static_cast<size_t>(rank) * (R4 * CTH);
+#pragma unroll
+  for (int r = 0; r < R4; ++r) mine[r * CTH + ct] = make_int4(acc[4 * r], acc[4 * r + 1], acc[4 * r + 2], acc[4 * r + 3]);
+  __threadfence();
+  named_bar_sync(2, CTH);
+  if (ct == 0) s_last = (atomicAdd(ctr + tile, 1) == split - 1) ? 1 : 0;
+  named_bar_sync(2, CTH);
+  if (!s_last) return false;
+  __threadfence();
+  for (int q = 0; q < split; ++q) {
+    if (q == rank) continue;
+    const int4* src = wt + static_cast<size_t>(q) * (R4 * CTH);
+#pragma unroll
+    for (int r = 0; r < R4; ++r) {
+      const int4 v = __ldcg(src + r * CTH + ct);
+      acc[4 * r] += v.x;
+      acc[4 * r + 1] += v.y;
+      acc[4 * r + 2] += v.z;
+      acc[4 * r + 3] += v.w;
+    }
+  }
+  if (ct == 0) ctr[tile] = 0;
+  return true;
+}
+
+// Second half of both kernels' staged epilogue: one warpgroup's float32 outputs, staged in shared
+// memory at stg as [token][LD] (ROWS tokens, 4 * TPR weight rows from nb), to out[m_first + t, nb..]
+// for the tokens below M. TPR threads a token row, four consecutive outputs each: one 8-byte
+// (16-bit types) or 16-byte (float32) store where N and the pointer allow, else one per output.
+template <int TPR, int ROWS, int LD>
+FQ_DEV void store_staged(const GemmArgs& g, uint32_t stg, int ct, int m_first, int nb) {
+  const int q = ct % TPR;
+  const int nq = nb + 4 * q;
+  const bool vec = (g.N % 4 == 0) && (reinterpret_cast<uintptr_t>(g.out) % 16 == 0) && nq + 4 <= g.N;
+  for (int t = ct / TPR; t < ROWS && m_first + t < g.M; t += 128 / TPR) {
+    const uint4 v = lds128(stg + static_cast<uint32_t>(t * LD + 4 * q) * 4u);
+    const float y[4] = {__uint_as_float(v.x), __uint_as_float(v.y), __uint_as_float(v.z), __uint_as_float(v.w)};
+    const size_t o = static_cast<size_t>(m_first + t) * g.N + nq;
+    if (vec) {
+      store4(g.out, g.out_dtype, o, y[0], y[1], y[2], y[3]);
+    } else {
+#pragma unroll
+      for (int i = 0; i < 4; ++i)
+        if (nq + i < g.N) store1(g.out, g.out_dtype, o + i, y[i]);
+    }
+  }
+}
+
 template <int WBITS, int WGM, int WGN, int BN, int CM, int U>
 struct WTr {
   static_assert(CM == 1 || CM == 2, "cluster size along M");
@@ -321,39 +380,8 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
     }
     wgmma_wait<0>();
     fence_operand(acc);
-    if (split > 1) {
-      // Split-K fix-up: each CTA stores its accumulators to the workspace in register order
-      // (16-byte pieces, consecutive consumer threads adjacent), takes a ticket; the last CTA of
-      // the tile adds the others' partials to its own registers (integer sums: exact in any
-      // order) and runs the epilogue below, then resets the ticket for the next launch.
-      constexpr int R4 = BN / 8;  // int4 pieces per thread
-      const int ct = tid - 128;
-      const size_t tile = static_cast<size_t>(blockIdx.y) * gridDim.x + blockIdx.x;
-      int4* wt = reinterpret_cast<int4*>(ws) + tile * split * (R4 * C::CTH);
-      int4* mine = wt + static_cast<size_t>(rank) * (R4 * C::CTH);
-#pragma unroll
-      for (int r = 0; r < R4; ++r)
-        mine[r * C::CTH + ct] = make_int4(acc[4 * r], acc[4 * r + 1], acc[4 * r + 2], acc[4 * r + 3]);
-      __threadfence();
-      named_bar_sync(2, C::CTH);
-      if (ct == 0) s_last = (atomicAdd(ctr + tile, 1) == split - 1) ? 1 : 0;
-      named_bar_sync(2, C::CTH);
-      if (!s_last) return;
-      __threadfence();
-      for (int q = 0; q < split; ++q) {
-        if (q == rank) continue;
-        const int4* src = wt + static_cast<size_t>(q) * (R4 * C::CTH);
-#pragma unroll
-        for (int r = 0; r < R4; ++r) {
-          const int4 v = __ldcg(src + r * C::CTH + ct);
-          acc[4 * r] += v.x;
-          acc[4 * r + 1] += v.y;
-          acc[4 * r + 2] += v.z;
-          acc[4 * r + 3] += v.w;
-        }
-      }
-      if (ct == 0) ctr[tile] = 0;
-    }
+    // split-K: the last CTA of the tile holds the whole sums and runs the epilogue
+    if (split > 1 && !split_k_reduce<BN / 2, C::CTH>(acc, ws, ctr, split, rank, tid - 128, s_last)) return;
     pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
 
     // ---- epilogue: acc[4j + e] = (token g, row 8j + 2t + e), acc[4j + 2 + e] = (token g + 8, same).
@@ -380,30 +408,12 @@ __global__ void __launch_bounds__(128 * (WGM * WGN + 1), 1)
       const float s0 = n0ok ? g.w_scale[n] : 0.f, s1 = n1ok ? g.w_scale[n + 1] : 0.f;
       const float b0 = (has_bias && n0ok) ? g.bias[n] : 0.f, b1 = (has_bias && n1ok) ? g.bias[n + 1] : 0.f;
       const uint32_t at = stg + static_cast<uint32_t>(tr * C::EPI_LD + 8 * j + 2 * t4) * 4u;
-      asm volatile("st.shared.v2.f32 [%0], {%1, %2};\n" ::"r"(at), "f"(epi_int(acc[4 * j] >> SH, d0, s0, b0, has_bias)),
-                   "f"(epi_int(acc[4 * j + 1] >> SH, d0, s1, b1, has_bias)) : "memory");
-      asm volatile("st.shared.v2.f32 [%0], {%1, %2};\n" ::"r"(at + 8u * C::EPI_LD * 4u),
-                   "f"(epi_int(acc[4 * j + 2] >> SH, d1, s0, b0, has_bias)),
-                   "f"(epi_int(acc[4 * j + 3] >> SH, d1, s1, b1, has_bias)) : "memory");
+      sts64(at, epi_int(acc[4 * j] >> SH, d0, s0, b0, has_bias), epi_int(acc[4 * j + 1] >> SH, d0, s1, b1, has_bias));
+      sts64(at + 8u * C::EPI_LD * 4u, epi_int(acc[4 * j + 2] >> SH, d1, s0, b0, has_bias),
+            epi_int(acc[4 * j + 3] >> SH, d1, s1, b1, has_bias));
     }
     named_bar_sync(4 + c, 128);  // this warpgroup's tile is staged
-    // BN / 4 threads per token row, four consecutive outputs each
-    constexpr int TPR = BN / 4;
-    const int ct = tid & 127, q = ct % TPR;
-    const int nq = nb + 4 * q;
-    const bool vec = (N % 4 == 0) && (reinterpret_cast<uintptr_t>(g.out) % 16 == 0) && nq + 4 <= N;
-    for (int t = ct / TPR; t < 64 && m0 + cm * 64 + t < M; t += 128 / TPR) {
-      const uint4 v = lds128(stg + static_cast<uint32_t>(t * C::EPI_LD + 4 * q) * 4u);
-      const float y[4] = {__uint_as_float(v.x), __uint_as_float(v.y), __uint_as_float(v.z), __uint_as_float(v.w)};
-      const size_t o = static_cast<size_t>(m0 + cm * 64 + t) * N + nq;
-      if (vec) {
-        store4(g.out, g.out_dtype, o, y[0], y[1], y[2], y[3]);
-      } else {
-#pragma unroll
-        for (int i = 0; i < 4; ++i)
-          if (nq + i < N) store1(g.out, g.out_dtype, o + i, y[i]);
-      }
-    }
+    store_staged<BN / 4, 64, C::EPI_LD>(g, stg, tid & 127, m0 + cm * 64, nb);  // BN / 4 threads a token row
   }
   if constexpr (CM > 1) {
     // Neither CTA leaves while the peer may still multicast into it or arrive on its barriers.
@@ -656,35 +666,8 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
       if (lane == 0) mbar_arrive(bar_base + 8 * (STAGES + slot));  // this stage's tiles are read
     }
     fence_operand(acc);
-    if (split > 1) {  // the split-K fix-up of the kernel above, on this kernel's register order
-      constexpr int R4 = C::ACC / 4;
-      const int ct = tid - 128;
-      const size_t tile = static_cast<size_t>(blockIdx.y) * gridDim.x + blockIdx.x;
-      int4* wt = reinterpret_cast<int4*>(ws) + tile * split * (R4 * C::CTH);
-      int4* mine = wt + static_cast<size_t>(rank) * (R4 * C::CTH);
-#pragma unroll
-      for (int r = 0; r < R4; ++r)
-        mine[r * C::CTH + ct] = make_int4(acc[4 * r], acc[4 * r + 1], acc[4 * r + 2], acc[4 * r + 3]);
-      __threadfence();
-      named_bar_sync(2, C::CTH);
-      if (ct == 0) s_last = (atomicAdd(ctr + tile, 1) == split - 1) ? 1 : 0;
-      named_bar_sync(2, C::CTH);
-      if (!s_last) return;
-      __threadfence();
-      for (int q = 0; q < split; ++q) {
-        if (q == rank) continue;
-        const int4* src = wt + static_cast<size_t>(q) * (R4 * C::CTH);
-#pragma unroll
-        for (int r = 0; r < R4; ++r) {
-          const int4 v = __ldcg(src + r * C::CTH + ct);
-          acc[4 * r] += v.x;
-          acc[4 * r + 1] += v.y;
-          acc[4 * r + 2] += v.z;
-          acc[4 * r + 3] += v.w;
-        }
-      }
-      if (ct == 0) ctr[tile] = 0;
-    }
+    // split-K: the last CTA of the tile holds the whole sums and runs the epilogue
+    if (split > 1 && !split_k_reduce<C::ACC, C::CTH>(acc, ws, ctr, split, rank, tid - 128, s_last)) return;
     pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
 
     // ---- epilogue: acc[4j + e] = (row n, token 8j + 2t + e), acc[4j + 2 + e] = (row n + 8, same).
@@ -713,23 +696,8 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
       }
     }
     named_bar_sync(4 + c, 128);  // this warpgroup's tile is staged
-    // 16 threads per token row, four consecutive outputs each: a warp stores two token rows of
-    // 64 outputs (128 contiguous bytes of bf16 each).
-    const int ct = tid & 127, q = ct & 15;
-    const int nq = n0 + c * 64 + 4 * q;
-    const bool vec = (N % 4 == 0) && (reinterpret_cast<uintptr_t>(g.out) % 16 == 0) && nq + 4 <= N;
-    for (int t = ct >> 4; t < BT && m0 + t < M; t += 8) {
-      const uint4 v = lds128(stg + static_cast<uint32_t>(t * C::EPI_LD + 4 * q) * 4u);
-      const float y[4] = {__uint_as_float(v.x), __uint_as_float(v.y), __uint_as_float(v.z), __uint_as_float(v.w)};
-      const size_t o = static_cast<size_t>(m0 + t) * N + nq;
-      if (vec) {
-        store4(g.out, g.out_dtype, o, y[0], y[1], y[2], y[3]);
-      } else {
-#pragma unroll
-        for (int i = 0; i < 4; ++i)
-          if (nq + i < N) store1(g.out, g.out_dtype, o + i, y[i]);
-      }
-    }
+    // 16 threads a token row: a warp stores two token rows of 64 outputs (128 bytes each in bf16)
+    store_staged<16, BT, C::EPI_LD>(g, stg, tid & 127, m0, n0 + c * 64);
   }
 #else
   (void)g;
