@@ -555,6 +555,9 @@ struct RaTr {
   static constexpr int BAR_BYTES = 2 * STAGES * 8;    // full[STAGES], empty[STAGES]
   static constexpr int SMEM = STAGES * STAGE + 1024 + BAR_BYTES;
   static constexpr int ACC = BT / 2;
+  // stages a consumer converts and issues between two waits for its wgmmas (2 where n <= 64)
+  static constexpr int SB = BT <= 64 ? 2 : 1;
+  static_assert(STAGES >= 2 * SB, "a batch's successor is loaded before the batch is released");
   // Epilogue staging in the drained ring: float32 [token][row] per consumer warpgroup, 68 floats
   // a token (64 rows + 4: the four token pairs of a quad's stores land in different banks).
   static constexpr int EPI_LD = 68;
@@ -633,37 +636,57 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     // this thread's weight rows inside the tile: g8 and g8 + 8 of its warp's 16 (64 bytes a row)
     const uint32_t wrow = C::ACT_BYTES + (c * 64 + warp_in_wg * 16 + g8) * 64;
     int acc[C::ACC];  // not initialised: the first wgmma runs with scale-d = 0
-    // The packed pieces of the next stage are loaded while this stage's wgmmas run; the A
-    // registers are only written (ra_fragment) once those have retired: ptxas serializes every
-    // wgmma of a kernel that defines wgmma input registers while a wgmma is in flight (C7513),
-    // even registers the in-flight ones do not read. The other consumer warpgroup (wgn = 2)
-    // keeps the tensor cores busy while this one converts.
-    uint4 raw[2][4];
-    auto load_raw = [&](int s) {
+    // The packed pieces of the next batch of SB stages are loaded while this batch's wgmmas run;
+    // the A registers are only written (ra_fragment) once those have retired: ptxas serializes
+    // every wgmma of a kernel that defines wgmma input registers while a wgmma is in flight
+    // (C7513), even registers the in-flight ones do not read. So each batch pays one wgmma
+    // pipeline drain: at a few tokens (wgmma n <= 64, a short instruction) two stages a batch
+    // halve those drains; the other consumer warpgroup (wgn = 2) keeps the tensor cores busy
+    // while this one converts.
+    constexpr int SB = C::SB;
+    uint4 raw[SB][2][4];
+    auto load_raw = [&](int s, int i) {  // stage s's packed pieces of this thread's rows into raw[i]
       const int slot = s % STAGES;
       mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
       const uint32_t sb = base + slot * C::STAGE + wrow;
 #pragma unroll
       for (int kk = 0; kk < 4; ++kk) {
-        raw[0][kk] = lds128(sb + 16 * kk);
-        raw[1][kk] = lds128(sb + 512 + 16 * kk);
+        raw[i][0][kk] = lds128(sb + 16 * kk);
+        raw[i][1][kk] = lds128(sb + 512 + 16 * kk);
       }
     };
-    load_raw(0);
-    for (int s = 0; s < KC; ++s) {
-      const int slot = s % STAGES;
-      uint32_t a[4][4];
+    // NS stages from s (raw[0..NS) hold them): convert, issue, load the next batch, retire, release.
+    // Stage s + 2 SB - 1 is loaded before stages s.. are released: STAGES >= 2 SB (RaTr).
+    auto batch = [&](auto ns, int s) {
+      constexpr int NS = decltype(ns)::value;
+      uint32_t a[NS][4][4];
 #pragma unroll
-      for (int kk = 0; kk < 4; ++kk) ra_fragment(raw[0][kk], raw[1][kk], t4, a[kk]);
-      const uint64_t db = desc_sw128(base + slot * C::STAGE);
+      for (int i = 0; i < NS; ++i)
+#pragma unroll
+        for (int kk = 0; kk < 4; ++kk) ra_fragment(raw[i][0][kk], raw[i][1][kk], t4, a[i][kk]);
       wgmma_fence();  // the A registers were just written
 #pragma unroll
-      for (int kk = 0; kk < 4; ++kk)  // +32 bytes per k32 step inside the swizzled 128-byte rows
-        WgmmaS8RA<BT>::mma(acc, a[kk], db + 2 * kk, (s > 0 || kk > 0) ? 1 : 0);
+      for (int i = 0; i < NS; ++i) {
+        const uint64_t db = desc_sw128(base + ((s + i) % STAGES) * C::STAGE);
+#pragma unroll
+        for (int kk = 0; kk < 4; ++kk)  // +32 bytes per k32 step inside the swizzled 128-byte rows
+          WgmmaS8RA<BT>::mma(acc, a[i][kk], db + 2 * kk, (s + i > 0 || kk > 0) ? 1 : 0);
+      }
       wgmma_commit();
-      if (s + 1 < KC) load_raw(s + 1);
+#pragma unroll
+      for (int i = 0; i < SB; ++i)
+        if (s + NS + i < KC) load_raw(s + NS + i, i);
       wgmma_wait<0>();
-      if (lane == 0) mbar_arrive(bar_base + 8 * (STAGES + slot));  // this stage's tiles are read
+      if (lane == 0) {
+#pragma unroll
+        for (int i = 0; i < NS; ++i) mbar_arrive(bar_base + 8 * (STAGES + (s + i) % STAGES));  // tiles read
+      }
+    };
+    for (int i = 0; i < SB && i < KC; ++i) load_raw(i, i);
+    int s = 0;
+    for (; s + SB <= KC; s += SB) batch(std::integral_constant<int, SB>{}, s);
+    if constexpr (SB > 1) {
+      if (s < KC) batch(std::integral_constant<int, 1>{}, s);  // an odd chunk count: one stage left
     }
     fence_operand(acc);
     // split-K: the last CTA of the tile holds the whole sums and runs the epilogue
