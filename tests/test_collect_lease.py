@@ -54,6 +54,10 @@ def _lease(tmp_path, name="lease.tgz", device=DEV, table_device=DEV, entries=(41
     (work / "policy-stock" / "policy-groot_n17.log").write_text("groot_n17 rc=0\n")
     (work / "policy-stock" / "policy-groot_n17-stock_forwards-h100-2026-12-18.json").write_text(
         json.dumps({"policy": "groot_n17", "arms": {}, "engine_forwards": False}))
+    (work / "ab-base").mkdir()  # tools/device/ab_kernels.sh: the kernel table with another commit's library
+    (work / "ab-base" / "kernels-h100-2026-12-18.json").write_text(json.dumps({"rows": [], "commit": "0ld0ld0"}))
+    (work / "ab-base" / "bench.log").write_text("n17.llm.o ...\n")
+    (work / "ncu.txt").write_text("==PROF== Disconnected\n")
     tgz = tmp_path / name
     with tarfile.open(tgz, "w:gz") as tf:
         tf.add(work, arcname=".")
@@ -74,7 +78,11 @@ def test_files_each_part_under_its_name_with_device_date_and_commit(tmp_path):
                      "sweep-w4a16-h100-2026-12-18.json",
                      "sweep-main-h100-2026-12-18.json", "sweep-main-h100-2026-12-18.log",
                      "trace-pi05-fq_w4a4-h100-2026-12-18-guards.json.gz",
-                     "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json"])
+                     "trace-pi05-fq_w4a4-h100-2026-12-18.json.gz", "tuning-h100-2026-12-18.json",
+                     "kernels-h100-2026-12-18-ab-base.json", "bench-h100-2026-12-18-ab-base.log",
+                     "ncu-h100-2026-12-18.log"])
+    # the other commit's table keeps its own commit
+    assert json.loads((out / "kernels-h100-2026-12-18-ab-base.json").read_text())["commit"] == "0ld0ld0"
     assert json.loads((out / "policy-pi05-h100-2026-12-18-guards.json").read_text())["guards"] == "tensors"
     assert json.loads((out / "policy-pi05-h100-2026-12-18-reversed.json").read_text())["arm_order"][0] == "fq_w4a4"
     assert json.loads((out / "sweep-m41-h100-2026-12-18.json").read_text())["commit"] == "f00dbee"

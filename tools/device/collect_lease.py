@@ -127,6 +127,13 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
                     print(f"not shipped: no entry beats the heuristic on {dev} ({shipped.name} removed)")
         for j in sorted(work.glob("kernels-*.json")):
             put(j, j.name, json_commit=True)
+        # tools/device/ab_kernels.sh: the same table with the library of another commit (its own
+        # commit in the JSON), and its log
+        for d in sorted(work.glob("ab-*")):
+            for j in sorted(d.glob("kernels-*.json")):
+                put(j, f"{j.stem}-{d.name}.json")
+            if (d / "bench.log").is_file():
+                put(d / "bench.log", f"bench-{slug}-{date}-{d.name}.log")
         # the policy runs: as the protocol says, (part "reversed") its arms again in the reverse order,
         # (lease.sh part "guards") with tensor guards only, and
         # (part "stock") with lerobot's own forwards (their JSON names say so already)
@@ -138,7 +145,7 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
                 put(t, f"{t.name[:-len('.json.gz')]}-{slug}-{date}{tag}.json.gz")
             for log in sorted((work / sub).glob("policy-*.log")):
                 put(log, f"{log.stem}-{slug}-{date}{tag}.log")
-        for log in ("bench.log", "smoke.log", "ncu.txt"):  # ncu.txt: device_session.sh profile
+        for log in ("bench.log", "smoke.log", "ncu.txt"):  # ncu.txt: kernels/tools/device_session.sh profile
             if (work / log).is_file():
                 put(work / log, f"{Path(log).stem}-{slug}-{date}.log")
     # the policies' compile caches (fq.bench policy --compile-cache) come back beside the archive,
