@@ -6,7 +6,8 @@
 # Compute pass (kernels/tools/device_session.sh profile) with the time left. From the repository
 # root, with .whl, the build and .lease_in carried:
 #   FQ_COMMIT=<hash> OUT=... tools/device/ab_kernels.sh [SECONDS]     (default 480)
-# AB_MS_<name> (e.g. AB_MS_mid=16,32,64) limits a library's table to those token counts.
+# AB_MS_<name> (e.g. AB_MS_mid=16,32,64) limits a library's table to those token counts; AB_TESTS
+# replaces the tests' -k selection (a short call: the tests of the kernels that changed).
 # Everything is written under $WORK (default /tmp/fq_ab) and packed into $OUT/lease.tgz every 15 s;
 # tools/device/collect_lease.py files ab-<name>/kernels-*.json as kernels-<device>-<date>-ab-<name>.json.
 set -uo pipefail
@@ -28,7 +29,7 @@ nvidia-smi --query-gpu=name,compute_cap,driver_version,clocks.sm,clocks.mem --fo
 python3 -c "from fq import kernels; kernels.load(); print('build:', kernels.build_info())" 2>&1 | tail -1
 timeout 60 python3 tests/gpu/sanitize_kernels.py --kinds 1,2,3,5,9,10 > "$W/smoke.log" 2>&1; tail -1 "$W/smoke.log"
 timeout "$(cap 110)" python3 -m pytest -q -p no:cacheprovider -rfEs --timeout 100 tests/gpu/test_kernels.py \
-  -k "not skinny and not w4a16 and not sanitizer" 2>&1 | tail -30 | tee "$W/tests.log"
+  -k "${AB_TESTS:-not skinny and not w4a16 and not sanitizer}" 2>&1 | tail -30 | tee "$W/tests.log"
 echo "tests done at $(( $(date +%s) - t0 ))s"
 bench() {  # $1: output folder, then the benchmark's own arguments
   local d="$1"; shift
