@@ -154,3 +154,30 @@ def test_shipping_into_another_models_table_is_refused_before_anything_is_filed(
     with pytest.raises(ValueError, match="without --ship-table"):
         cl.collect(_lease(tmp_path, "b.tgz", device=pcie, table_device=pcie), "c2", "2026-12-18", out, True, tdir)
     assert not (out / "gpu-tests-h100-2026-12-18b.log").exists()
+
+
+def test_compare_tables_geomean_per_token_count(tmp_path):
+    """tools/device/compare_tables.py against ratios computed here from fresh random times."""
+    import math
+    import random
+    spec2 = importlib.util.spec_from_file_location("compare_tables", ROOT / "tools" / "device" / "compare_tables.py")
+    ct = importlib.util.module_from_spec(spec2)
+    spec2.loader.exec_module(ct)
+    rnd = random.Random()
+    shapes, ms = ["a", "b", "c"], [16, 1024]
+    base = {"device": DEV, "commit": "b", "rows": [{"shape": s, "M": m, "w4a4_us": rnd.uniform(1, 50)}
+                                                    for s in shapes for m in ms]}
+    q = {(s, m): rnd.uniform(0.5, 1.5) for s in shapes for m in ms}
+    new = {"device": DEV, "commit": "n", "rows": [{"shape": r["shape"], "M": r["M"],
+                                                    "w4a4_us": r["w4a4_us"] * q[r["shape"], r["M"]]}
+                                                   for r in base["rows"]] + [{"shape": "z", "M": 16, "w4a4_us": 1.0}]}
+    res = ct.compare(base, new, ("w4a4_us",))
+    for m in ms:
+        want = math.prod(q[s, m] for s in shapes) ** (1 / len(shapes))
+        assert res["geomean"]["w4a4_us"][m] == pytest.approx(want, rel=1e-12)
+    assert len(res["rows"]) == len(shapes) * len(ms)  # the row only one table has is left out
+    with pytest.raises(ValueError, match="two devices"):
+        ct.compare(base, {**new, "device": "other"})
+    (tmp_path / "b.json").write_text(json.dumps(base))
+    (tmp_path / "n.json").write_text(json.dumps(new))
+    assert ct.main([str(tmp_path / "b.json"), str(tmp_path / "n.json"), "--fields", "w4a4_us"]) == 0

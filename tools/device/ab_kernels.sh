@@ -9,7 +9,9 @@
 # AB_MS_<name> (e.g. AB_MS_mid=16,32,64) limits a library's table to those token counts; AB_TESTS
 # replaces the tests' -k selection (a short call: the tests of the kernels that changed).
 # Everything is written under $WORK (default /tmp/fq_ab) and packed into $OUT/lease.tgz every 15 s;
-# tools/device/collect_lease.py files ab-<name>/kernels-*.json as kernels-<device>-<date>-ab-<name>.json.
+# tools/device/collect_lease.py files ab-<name>/kernels-*.json as kernels-<device>-<date>-ab-<name>.json;
+# tools/device/compare_tables.py BASE NEW prints the ratios (the 2026-12-21 kind-10 rule, for one:
+# results/bench/kernels-h200-2026-12-21.json against -21b.json, W4A4 GEMM 0.916 / 0.897 at 256 / 1024 tokens).
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 budget="${1:-480}"
