@@ -126,7 +126,7 @@ def _lease(tmp_path, budget, **env):
     tree, bindir, work = tmp_path / "tree", tmp_path / "bin", tmp_path / "work"
     (tree / "tools" / "device").mkdir(parents=True)
     (tree / ".whl").mkdir()
-    for name in ("lease.sh", "tuning.sh"):
+    for name in ("lease.sh", "tuning.sh", "call.sh"):
         (tree / "tools" / "device" / name).write_text((ROOT / "tools" / "device" / name).read_text())
     for name, body in LEASE_STAND_INS.items():
         (tree / "tools" / "device" / name).write_text("#!/usr/bin/env bash\n" + body)
