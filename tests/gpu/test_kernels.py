@@ -64,6 +64,8 @@ PROLOGUE_CASES = [
     (6, 1000, torch.float16, 4, 8, False, 0.5),
     (300, 2048, torch.bfloat16, 4, 0, False, 1.0),
     (2, 32768, torch.bfloat16, 4, 64, True, 1.0),
+    (5, 520, torch.bfloat16, 4, 16, True, 1.0),    # two-piece groups, a partial last group
+    (6, 1032, torch.float16, 8, 8, False, 1.0),    # four-piece groups wider than beta, partial last one
 ]
 
 
@@ -80,6 +82,32 @@ def test_prologue_bit_identical(rng, m, k, dtype, bits, beta, use_inv, clip):
     assert torch.equal(d, ref_delta), f"delta differs at {(d != ref_delta).nonzero()[:5].tolist()}"
     if m >= 3:
         assert float(d[1]) == 0.0 and not c[1].any()
+
+
+@pytest.mark.parametrize("bits", [4, 8])
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32])
+def test_prologue_ties_and_extreme_rows(rng, bits, dtype):
+    """Quotients exactly halfway between codes (rounded to even), and rows whose delta lies on
+    either side of the range where the kernel divides by one reciprocal per row (2^-90 .. 2^90;
+    outside it, IEEE division per element): the same codes as the reference."""
+    q = 2 ** (bits - 1) - 1
+    k = 2048
+    rows = []
+    for j in (-3, 0, 5):  # delta = 2^j exactly: amax q 2^j, elements (n + 1/2) 2^j
+        halves = torch.randint(-q - 1, q + 1, (k,), generator=rng).float() + 0.5
+        row = halves.clamp(-q + 0.5, q - 0.5) * 2.0 ** j
+        row[0] = q * 2.0 ** j
+        rows.append(row)
+    for e in (-125, -100, -92, -88, 0, 88, 92, 100):  # amax ~ 2^e around the fast path's limits
+        rows.append(torch.randn(k, generator=rng) * 2.0 ** e)
+    x = torch.stack(rows).to(dtype)
+    assert bool((site_prologue(x[:3], bits, beta=None)[0][:, 1:] % 2 == 0).all())  # ties went to even
+    for beta in (0, 64):
+        ref_codes, ref_delta = site_prologue(x, bits, beta=beta or None)
+        codes, delta = kernels.prologue(x.to(DEV), None, beta, bits)
+        bad = (codes.cpu() != ref_codes).nonzero()
+        assert bad.numel() == 0, f"beta {beta}: {bad.shape[0]} codes differ, first at {bad[:5].tolist()}"
+        assert torch.equal(delta.cpu(), ref_delta)
 
 
 def test_prologue_3d_and_noncontiguous(rng):
