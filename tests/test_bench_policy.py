@@ -248,6 +248,7 @@ def test_policy_bench_harness_on_tiny_cpu(policy, tmp_path):
     assert w4a16 == [{"op": "w4a16", "M": 1, "K": spec.channels, "N": rows, "launches": _steps(model)}], w4a16
     saved = json.loads(open(res["written"]).read())
     assert saved["policy"] == policy and saved["commit"] is not None
+    assert "written" not in saved  # the path of the machine that ran it stays out of the file
     assert saved["arms"]["eager_bf16"]["components"] == arms["eager_bf16"]["components"]
     text = table(res)
     steps_cell = f"x{expected['model.denoise_step' if policy == 'pi05' else 'action_head.get_action_with_features']:<5d}"

@@ -684,7 +684,9 @@ def _write(result: dict, out_dir: Path | None, partial: bool) -> None:
     stock = "" if result.get("engine_forwards", True) else "-stock_forwards"
     name = f"policy-{result['policy']}{size}{stock}-{device_slug(result['device'])}-{result['date']}.json"
     result["partial"] = partial
-    (out_dir / name).write_text(json.dumps(result, indent=1, default=str))
+    # "written" (where the previous write went: a path of the machine that ran it) stays out of the file
+    saved = {k: v for k, v in result.items() if k != "written"}
+    (out_dir / name).write_text(json.dumps(saved, indent=1, default=str))
     result["written"] = str(out_dir / name)
 
 
