@@ -244,22 +244,23 @@ cudaError_t launch_prologue_t(const PrologueArgs& a, int threads, cudaStream_t s
                             a.delta, a.K, a.beta, a.q, a.clip, a.use_clip, a.norm, vec_ok);
 }
 
-// Pieces per thread: groups of G = 4 contiguous pieces (32 elements) from K = 1024 up, G = 2 from
-// K = 512, else single pieces; then as few pieces per thread as keep the CTA within 512 threads.
+// Pieces per thread: single pieces (G = 1), as few per thread as keep the CTA within 512 threads.
+// (Groups of four contiguous pieces, one shuffle stage at beta = 64, measured 1.2-1.6x slower on
+// an H100 on 2026-12-22: a warp's 16-byte loads then span 2 KB instead of 512 B, and at a few
+// tokens each thread's longer serial chain costs more than the shuffles it saves.)
 template <typename T>
 cudaError_t launch_prologue_seg(const PrologueArgs& a, cudaStream_t stream, bool pdl) {
   const int segs = (a.K + 7) / 8;
-  const int group = segs >= 128 ? 4 : segs >= 64 ? 2 : 1;
-  int seg = group;
+  int seg = 1;
   while (seg < 8 && (segs + seg - 1) / seg > 512) seg *= 2;
   int threads = (segs + seg - 1) / seg;
   threads = ((threads + 31) / 32) * 32;
   if (threads > 512) return cudaErrorInvalidValue;
   switch (seg) {
     case 1: return launch_prologue_t<T, 1, 1>(a, threads, stream, pdl);
-    case 2: return launch_prologue_t<T, 2, 2>(a, threads, stream, pdl);
-    case 4: return launch_prologue_t<T, 4, 4>(a, threads, stream, pdl);
-    default: return launch_prologue_t<T, 8, 4>(a, threads, stream, pdl);
+    case 2: return launch_prologue_t<T, 2, 1>(a, threads, stream, pdl);
+    case 4: return launch_prologue_t<T, 4, 1>(a, threads, stream, pdl);
+    default: return launch_prologue_t<T, 8, 1>(a, threads, stream, pdl);
   }
 }
 

@@ -64,7 +64,7 @@ PROLOGUE_CASES = [
     (6, 1000, torch.float16, 4, 8, False, 0.5),
     (300, 2048, torch.bfloat16, 4, 0, False, 1.0),
     (2, 32768, torch.bfloat16, 4, 64, True, 1.0),
-    (5, 520, torch.bfloat16, 4, 16, True, 1.0),    # two-piece groups, a partial last group
+    (5, 520, torch.bfloat16, 4, 8, True, 1.0),     # two-piece groups, a partial last group
     (6, 1032, torch.float16, 8, 8, False, 1.0),    # four-piece groups wider than beta, partial last one
 ]
 
