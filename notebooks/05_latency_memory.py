@@ -241,7 +241,8 @@ else:
 # ran them (on sm_90 INT4 has no native tensor-core path), not the paper's TensorRT plugins.
 
 # %%
-kfiles = sorted(Path(f) for f in glob.glob(str(root / KERNEL_BENCH_GLOB)))
+# (kernels-...-ab-<name>.json are the A/B tables of other commits' libraries, tools/device/ab_kernels.sh)
+kfiles = sorted(Path(f) for f in glob.glob(str(root / KERNEL_BENCH_GLOB)) if "-ab-" not in Path(f).name)
 newest_kernels = {}  # the newest run per device
 for f in kfiles:
     doc = json.loads(f.read_text())
