@@ -6,10 +6,10 @@
 // z / delta_t is the correctly rounded one (div_by_row_delta, or __fdiv_rn) and the rounding is
 // half-to-even (code_byte_bits, or __float2int_rn).
 //
-// One CTA per token row; thread i owns the 8G-element groups i, i + T, i + 2T, ... of the row
-// (G = 1, 2 or 4 contiguous 8-element pieces). Stages h < 8G run inside a thread, stages
-// 8G <= h < beta (beta <= 256) across lanes by __shfl_xor (a group's partner for stage h is
-// group ^ (h / 8G), always in the same warp).
+// One CTA per token row; thread i owns the 8-element pieces i, i + T, i + 2T, ... of the row
+// (the launcher uses G = 1 below). Stages h < 8 run inside a thread, stages 8 <= h < beta
+// (beta <= 256) across lanes by __shfl_xor (a piece's partner for stage h is piece ^ (h / 8),
+// always in the same warp).
 #include "common.cuh"
 #include "api.h"
 
@@ -78,7 +78,8 @@ FQ_DEV uint32_t code_byte_bits(float x, float qf) {
 
 // SEG 8-element pieces per thread, in groups of G contiguous pieces: thread i owns the 8G
 // contiguous elements of groups i, i + T, ... of the row, so the butterfly stages h < 8G run inside
-// the thread and only h = 8G ... beta/2 cross lanes (beta = 64, G = 4: one shuffle stage of six).
+// the thread and only h = 8G ... beta/2 cross lanes. The launcher takes G = 1: G = 4 (one shuffle
+// stage of six at beta = 64) measured 1.5x slower (launch_prologue_seg); kept for such A/B runs.
 template <typename T, int SEG, int G>
 __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, const float* __restrict__ inv_scale,
                                                         int8_t* __restrict__ codes, float* __restrict__ delta, int K,
