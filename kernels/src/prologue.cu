@@ -6,10 +6,9 @@
 // z / delta_t is the correctly rounded one (div_by_row_delta, or __fdiv_rn) and the rounding is
 // half-to-even (code_byte_bits, or __float2int_rn).
 //
-// One CTA per token row; thread i owns the 8-element pieces i, i + T, i + 2T, ... of the row
-// (the launcher uses G = 1 below). Stages h < 8 run inside a thread, stages 8 <= h < beta
-// (beta <= 256) across lanes by __shfl_xor (a piece's partner for stage h is piece ^ (h / 8),
-// always in the same warp).
+// One CTA per token row; thread i owns the 8-element segments i, i + T, i + 2T, ... of the row.
+// Stages h < 8 run inside a thread, stages 8 <= h < beta (beta <= 256) across lanes by
+// __shfl_xor (a segment's partner for stage h is segment ^ (h / 8), always in the same warp).
 #include "common.cuh"
 #include "api.h"
 
@@ -76,18 +75,11 @@ FQ_DEV uint32_t code_byte_bits(float x, float qf) {
   return __float_as_uint(__fadd_rn(fminf(fmaxf(x, -qf), qf), 12582912.0f));
 }
 
-// SEG 8-element pieces per thread, in groups of G contiguous pieces: thread i owns the 8G
-// contiguous elements of groups i, i + T, ... of the row, so the butterfly stages h < 8G run inside
-// the thread and only h = 8G ... beta/2 cross lanes. The launcher takes G = 1: G = 4 (one shuffle
-// stage of six at beta = 64) measured 1.5x slower (launch_prologue_seg); kept for such A/B runs.
-template <typename T, int SEG, int G>
+template <typename T, int SEG>
 __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, const float* __restrict__ inv_scale,
                                                         int8_t* __restrict__ codes, float* __restrict__ delta, int K,
                                                         int beta, int q, float clip, int use_clip, float norm,
                                                         int vec_ok) {
-  static_assert(SEG % G == 0, "whole groups per thread");
-  constexpr int NG = SEG / G;  // groups per thread
-  constexpr int E = 8 * G;     // elements per group
   __shared__ float red[32];
   pdl_wait();     // x may be written by the previous kernel in the stream
   pdl_trigger();  // let the consumer GEMM start streaming its weights now
@@ -98,47 +90,41 @@ __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, 
   const int NTH = blockDim.x;
   const T* xr = x + static_cast<size_t>(row) * K;
 
-  float v[NG][E];
+  float v[SEG][8];
 #pragma unroll
-  for (int s = 0; s < NG; ++s)
+  for (int s = 0; s < SEG; ++s) {
+    const int c0 = (tid + s * NTH) * 8;
+    if (vec_ok && c0 + 8 <= K) {
+      load8<T>(xr + c0, v[s]);
+      if (inv_scale != nullptr) {
+        float sc[8];
+        load8<float>(inv_scale + c0, sc);
 #pragma unroll
-    for (int g = 0; g < G; ++g) {
-      const int c0 = ((tid + s * NTH) * G + g) * 8;
-      float* w = &v[s][8 * g];
-      if (vec_ok && c0 + 8 <= K) {
-        float t[8];
-        load8<T>(xr + c0, t);
-        if (inv_scale != nullptr) {
-          float sc[8];
-          load8<float>(inv_scale + c0, sc);
+        for (int i = 0; i < 8; ++i) v[s][i] = __fmul_rn(v[s][i], sc[i]);
+      }
+    } else {
 #pragma unroll
-          for (int i = 0; i < 8; ++i) t[i] = __fmul_rn(t[i], sc[i]);
+      for (int i = 0; i < 8; ++i) {
+        const int c = c0 + i;
+        float u = 0.f;
+        if (c < K) {
+          u = load1<T>(xr + c);
+          if (inv_scale != nullptr) u = __fmul_rn(u, inv_scale[c]);
         }
-#pragma unroll
-        for (int i = 0; i < 8; ++i) w[i] = t[i];
-      } else {
-#pragma unroll
-        for (int i = 0; i < 8; ++i) {
-          const int c = c0 + i;
-          float u = 0.f;
-          if (c < K) {
-            u = load1<T>(xr + c);
-            if (inv_scale != nullptr) u = __fmul_rn(u, inv_scale[c]);
-          }
-          w[i] = u;
-        }
+        v[s][i] = u;
       }
     }
+  }
 
   if (beta > 0) {
-    // Butterfly stages h = 1, 2, ..., E/2 inside the thread.
+    // Butterfly stages h = 1, 2, 4 inside the thread.
 #pragma unroll
-    for (int h = 1; h < E; h *= 2) {
+    for (int h = 1; h < 8; h *= 2) {
       if (h < beta) {
 #pragma unroll
-        for (int s = 0; s < NG; ++s)
+        for (int s = 0; s < SEG; ++s)
 #pragma unroll
-          for (int i = 0; i < E; ++i)
+          for (int i = 0; i < 8; ++i)
             if ((i & h) == 0) {
               const float a = v[s][i], b = v[s][i + h];
               v[s][i] = __fadd_rn(a, b);
@@ -146,34 +132,34 @@ __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, 
             }
       }
     }
-    // Stages h = E .. beta/2 across lanes: lane ^ (h/E) holds the partner group.
+    // Stages h = 8 .. beta/2 across lanes: lane ^ (h/8) holds the partner segment.
 #pragma unroll
     for (int m = 1; m < 32; m *= 2) {
-      if (E * m < beta) {
+      if (8 * m < beta) {
         // lower element: a + b = own + partner; upper element: a - b = partner - own. Both are
         // fma(+-1, own, partner): the product is exact, so the single rounding equals the add's.
         const float sgn = (lane & m) ? -1.f : 1.f;
 #pragma unroll
-        for (int s = 0; s < NG; ++s)
+        for (int s = 0; s < SEG; ++s)
 #pragma unroll
-          for (int i = 0; i < E; ++i) {
+          for (int i = 0; i < 8; ++i) {
             const float p = __shfl_xor_sync(0xffffffffu, v[s][i], m);
             v[s][i] = __fmaf_rn(sgn, v[s][i], p);
           }
       }
     }
 #pragma unroll
-    for (int s = 0; s < NG; ++s)
+    for (int s = 0; s < SEG; ++s)
 #pragma unroll
-      for (int i = 0; i < E; ++i) v[s][i] = __fmul_rn(v[s][i], norm);
+      for (int i = 0; i < 8; ++i) v[s][i] = __fmul_rn(v[s][i], norm);
   }
 
   // Per-token absmax (exact).
   float amax = 0.f;
 #pragma unroll
-  for (int s = 0; s < NG; ++s)
+  for (int s = 0; s < SEG; ++s)
 #pragma unroll
-    for (int i = 0; i < E; ++i) amax = fmaxf(amax, fabsf(v[s][i]));
+    for (int i = 0; i < 8; ++i) amax = fmaxf(amax, fabsf(v[s][i]));
 #pragma unroll
   for (int o = 16; o > 0; o >>= 1) amax = fmaxf(amax, __shfl_xor_sync(0xffffffffu, amax, o));
   if (lane == 0) red[tid >> 5] = amax;
@@ -199,56 +185,53 @@ __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, 
 
   int8_t* cr = codes + static_cast<size_t>(row) * K;
 #pragma unroll
-  for (int s = 0; s < NG; ++s)
+  for (int s = 0; s < SEG; ++s) {
+    const int c0 = (tid + s * NTH) * 8;
+    uint32_t packed[2];
+    if (fast) {
+      // codes in the low bytes of code_byte_bits, gathered four to a word by byte permutes
 #pragma unroll
-    for (int g = 0; g < G; ++g) {
-      const int c0 = ((tid + s * NTH) * G + g) * 8;
-      const float* w = &v[s][8 * g];
-      uint32_t packed[2];
-      if (fast) {
-        // codes in the low bytes of code_byte_bits, gathered four to a word by byte permutes
+      for (int j = 0; j < 2; ++j) {
+        uint32_t b[4];
 #pragma unroll
-        for (int j = 0; j < 2; ++j) {
-          uint32_t b[4];
-#pragma unroll
-          for (int i = 0; i < 4; ++i) b[i] = code_byte_bits(div_by_row_delta(w[4 * j + i], d, y), qf);
-          packed[j] = __byte_perm(__byte_perm(b[0], b[1], 0x0040), __byte_perm(b[2], b[3], 0x0040), 0x5410);
-        }
-      } else {
-        packed[0] = packed[1] = 0u;
-#pragma unroll
-        for (int i = 0; i < 8; ++i) {
-          int c = 0;
-          if (nonzero) {
-            c = __float2int_rn(__fdiv_rn(w[i], d));
-            c = min(max(c, -q), q);
-          }
-          packed[i >> 2] |= (static_cast<uint32_t>(c) & 0xFFu) << (8 * (i & 3));
-        }
+        for (int i = 0; i < 4; ++i) b[i] = code_byte_bits(div_by_row_delta(v[s][4 * j + i], d, y), qf);
+        packed[j] = __byte_perm(__byte_perm(b[0], b[1], 0x0040), __byte_perm(b[2], b[3], 0x0040), 0x5410);
       }
-      if (vec_ok && c0 + 8 <= K) {
-        *reinterpret_cast<uint2*>(cr + c0) = make_uint2(packed[0], packed[1]);
-      } else {
+    } else {
+      packed[0] = packed[1] = 0u;
 #pragma unroll
-        for (int i = 0; i < 8; ++i)
-          if (c0 + i < K) cr[c0 + i] = static_cast<int8_t>((packed[i >> 2] >> (8 * (i & 3))) & 0xFF);
+      for (int i = 0; i < 8; ++i) {
+        int c = 0;
+        if (nonzero) {
+          c = __float2int_rn(__fdiv_rn(v[s][i], d));
+          c = min(max(c, -q), q);
+        }
+        packed[i >> 2] |= (static_cast<uint32_t>(c) & 0xFFu) << (8 * (i & 3));
       }
     }
+    if (vec_ok && c0 + 8 <= K) {
+      *reinterpret_cast<uint2*>(cr + c0) = make_uint2(packed[0], packed[1]);
+    } else {
+#pragma unroll
+      for (int i = 0; i < 8; ++i)
+        if (c0 + i < K) cr[c0 + i] = static_cast<int8_t>((packed[i >> 2] >> (8 * (i & 3))) & 0xFF);
+    }
+  }
 }
 
-template <typename T, int SEG, int G>
+template <typename T, int SEG>
 cudaError_t launch_prologue_t(const PrologueArgs& a, int threads, cudaStream_t stream, bool pdl) {
   cudaLaunchAttribute attr[1];
   const cudaLaunchConfig_t cfg = launch_config(dim3(a.M, 1, 1), dim3(threads, 1, 1), 0, stream, pdl, attr);
   const int vec_ok = a.vec_ok;
-  return cudaLaunchKernelEx(&cfg, prologue_kernel<T, SEG, G>, reinterpret_cast<const T*>(a.x), a.inv_scale, a.codes,
+  return cudaLaunchKernelEx(&cfg, prologue_kernel<T, SEG>, reinterpret_cast<const T*>(a.x), a.inv_scale, a.codes,
                             a.delta, a.K, a.beta, a.q, a.clip, a.use_clip, a.norm, vec_ok);
 }
 
-// Pieces per thread: single pieces (G = 1), as few per thread as keep the CTA within 512 threads.
-// (Groups of four contiguous pieces, one shuffle stage at beta = 64, measured 1.2-1.6x slower on
-// an H100 on 2026-12-22: a warp's 16-byte loads then span 2 KB instead of 512 B, and at a few
-// tokens each thread's longer serial chain costs more than the shuffles it saves.)
+// Segments per thread: as few as keep the CTA within 512 threads. (Four contiguous segments a
+// thread, one shuffle stage at beta = 64, measured 1.5x slower on an H100 on 2026-12-22: a warp's
+// 16-byte loads then span 2 KB instead of 512 B, and at a few tokens each thread's longer serial
+// chain costs more than the shuffles it saves.)
 template <typename T>
 cudaError_t launch_prologue_seg(const PrologueArgs& a, cudaStream_t stream, bool pdl) {
   const int segs = (a.K + 7) / 8;
@@ -258,10 +241,10 @@ cudaError_t launch_prologue_seg(const PrologueArgs& a, cudaStream_t stream, bool
   threads = ((threads + 31) / 32) * 32;
   if (threads > 512) return cudaErrorInvalidValue;
   switch (seg) {
-    case 1: return launch_prologue_t<T, 1, 1>(a, threads, stream, pdl);
-    case 2: return launch_prologue_t<T, 2, 1>(a, threads, stream, pdl);
-    case 4: return launch_prologue_t<T, 4, 1>(a, threads, stream, pdl);
-    default: return launch_prologue_t<T, 8, 1>(a, threads, stream, pdl);
+    case 1: return launch_prologue_t<T, 1>(a, threads, stream, pdl);
+    case 2: return launch_prologue_t<T, 2>(a, threads, stream, pdl);
+    case 4: return launch_prologue_t<T, 4>(a, threads, stream, pdl);
+    default: return launch_prologue_t<T, 8>(a, threads, stream, pdl);
   }
 }
 
