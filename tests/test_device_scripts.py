@@ -213,8 +213,6 @@ def test_shipped_table_is_the_one_made_on_the_gpu_present(tmp_path):
 # AB_MS_<name> limiting its token counts; the work folder is packed into $OUT/lease.tgz at exit.
 AB_PYTHON = r'''#!/usr/bin/env bash
 if [[ "$1" == "-m" && "$2" == "fq.bench" ]]; then
-  out=""; prev=""
-  for a in "$@"; do [[ "$prev" == "--out" ]] && out="$a"; prev="$a"; done
   echo "lib=${FQ_KERNELS_LIB:-this} commit=${FQ_COMMIT:-} args=${*:3}" >> "$AB_LOG"
 fi
 exit 0

@@ -33,10 +33,9 @@ bench() {  # $1: output folder, then the benchmark's own arguments
   echo "$(basename "$d") bench rc=$? at $(( $(date +%s) - t0 ))s"
 }
 libs=(); for d in .lease_in/ab-*/; do [[ -f "$d/libfq_kernels.so" ]] && libs+=("$(basename "$d")"); done
-first=1
 for name in "${libs[@]}" this; do
   (( $(left) >= 60 )) || { echo "no time for $name"; continue; }
-  if [[ "$name" == this ]]; then bench "$W" --skip-kinds 4,7
+  if [[ "$name" == this ]]; then bench "$W"
   else
     ms_var="AB_MS_${name#ab-}"; ms="${!ms_var:-}"
     FQ_KERNELS_LIB="$PWD/.lease_in/$name/libfq_kernels.so" FQ_COMMIT="$(cat ".lease_in/$name/COMMIT" 2>/dev/null)" \
