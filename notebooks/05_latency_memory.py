@@ -174,7 +174,11 @@ for f, doc in docs:
                     comp_rows.append({"run": run, "arm": ARM_LABEL.get(arm, arm),
                                       "component": "between components", "ms": max(r["components_rest_ms"], 0.0)})
             bench_rows.append({"file": f.name, "policy": doc.get("policy"), "device": doc.get("device"), "arm": arm,
-                               "median ms": r["median_ms"], "x eager": r.get("speedup_vs_eager"),
+                               "median ms": r["median_ms"],
+                               # the profiled call's GPU busy time: what the arm's kernels take, without the
+                               # host time that moves with the machine and the order (docs/latency.md)
+                               "GPU busy ms": ((r.get("kernels") or {}).get("timeline") or {}).get("busy_ms"),
+                               "x eager": r.get("speedup_vs_eager"),
                                "x compiled float": r.get("speedup_vs_compiled"),
                                "gate": (r.get("gate") or {}).get("pass")})
 if bench_rows:
@@ -194,6 +198,7 @@ if bench_rows:
             order = d.get("arm_order") or list(d.get("arms", {}))
             order_rows.append({"policy": pol, "device": dev, "date": d.get("date"), "commit": d.get("commit"),
                                "file": f.name, "timed first": order[0] if order else None,
+                               "a process per arm": bool(d.get("arm_processes")),
                                "W4A4 x compiled BF16": sp})
         if sps:
             sp = math.exp(sum(math.log(v) for _, _, v in sps) / len(sps))

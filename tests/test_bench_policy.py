@@ -1,6 +1,7 @@
 """The whole-policy latency harness on CPU with tiny policies (no timing claims): the compile
 targets, the per-arm build / first-call times, and the per-component profiling pass."""
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -268,12 +269,14 @@ def test_policy_bench_compiled_arm_records_first_call(tmp_path):
     res = run("pi05", ["compiled_bf16"], size="tiny", device="cpu", warmup=2, iterations=3, out_dir=None,
               compile_mode="default", compile_backend="eager", profile_calls=2, fp32_matmul="medium",
               compile_cache=tmp_path, compile_cache_out=tmp_path / "out")
-    cc = res["compile_cache"]
+    # (no file of the arm's own: the policy's file, as runs before per-arm files wrote it)
+    cc = res["arms"]["compiled_bf16"]["compile_cache"]
     assert cc["file"] == bad.name and cc["loaded"] is None and bad.name in cc["load_error"], cc
-    # what the process compiled is written to the out folder (nothing from this arm: Dynamo alone
-    # leaves no Inductor artifact; earlier tests' Inductor graphs in this process may be there),
-    # and the unreadable input stays as it was
-    assert (cc["written"] is None) == (not (tmp_path / "out" / bad.name).exists()), cc
+    # what the process compiled is written to the arm's file in the out folder (nothing from this
+    # arm: Dynamo alone leaves no Inductor artifact; earlier tests' Inductor graphs in this process
+    # may be there), and the unreadable input stays as it was
+    own = compile_cache_file(tmp_path / "out", "pi05", platform.processor() or "cpu", "compiled_bf16")
+    assert (cc["written"] is None) == (not own.exists()), cc
     assert bad.read_bytes() == b"garbage"
     assert "compile cache " + bad.name + ": not used" in table(res)
     assert res["float32_matmul_precision"] == "medium" and torch.get_float32_matmul_precision() == before
@@ -576,6 +579,50 @@ def _cache_probe(mode, path, cache_dir):
     return out.stdout
 
 
+_TWO_SAVES = """
+import sys, torch
+from torch._dynamo.utils import counters
+from fq.bench.policy import load_compile_cache, save_compile_cache
+from pathlib import Path
+mode, a, b = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+if mode == "load":
+    print("loaded", load_compile_cache(a)["loaded"], load_compile_cache(b)["loaded"])
+x = torch.randn(32, generator=torch.Generator().manual_seed(0))
+f = torch.compile(lambda t: (t.sin() * 2).cos())
+torch.testing.assert_close(f(x), (x.sin() * 2).cos())
+if mode == "save":
+    print("a", save_compile_cache(a, fresh=True))
+torch._dynamo.reset()
+g = torch.compile(lambda t: (t.exp() + 3).tanh())
+torch.testing.assert_close(g(x), (x.exp() + 3).tanh())
+if mode == "save":
+    print("b", save_compile_cache(b, fresh=True))
+print("hits", counters["inductor"]["fxgraph_cache_hit"], "misses", counters["inductor"]["fxgraph_cache_miss"])
+"""
+
+
+@pytest.mark.slow
+def test_two_arms_saved_in_one_process_each_keep_their_graphs(tmp_path):
+    """Two compiled arms in one process, each saved with fresh=True to its own file (as run()
+    does): a fresh process with an empty Inductor folder of its own loads both and compiles
+    neither graph. (Saved twice without it, torch 2.11 keeps only the second save's graphs
+    loadable: the first arm of a same-process run then recompiled on every later machine.)"""
+    import os
+    import subprocess
+    import sys
+    a, b = tmp_path / "compile-p-a-cpu.bin", tmp_path / "compile-p-b-cpu.bin"
+    for mode, cache in (("save", "inductor-a"), ("load", "inductor-b")):
+        env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / cache), "TORCHINDUCTOR_FX_GRAPH_CACHE": "1"}
+        out = subprocess.run([sys.executable, "-c", _TWO_SAVES, mode, str(a), str(b)], env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-2000:]
+        if mode == "save":
+            assert "hits 0 misses 2" in out.stdout, out.stdout
+            assert "'inductor': 1" in out.stdout.splitlines()[1], out.stdout  # b holds g's graph alone
+    assert "loaded {'aot_autograd': 1, 'inductor': 1} {'aot_autograd': 1, 'inductor': 1}" in out.stdout, out.stdout
+    assert "hits 2 misses 0" in out.stdout, out.stdout
+
+
 @pytest.mark.slow
 def test_compile_cache_round_trip_in_fresh_processes(tmp_path):
     """A compile cache saved by one process (fq.bench policy --compile-cache) makes a fresh one,
@@ -621,3 +668,69 @@ def test_time_call_keeps_the_garbage_collector_off_only_during_the_timed_calls()
         assert not gc.isenabled()
     finally:
         gc.enable()
+
+
+def test_arm_processes_merge_the_records_and_keep_an_arm_that_wrote_none(monkeypatch, tmp_path):
+    """run_arm_processes: one child process per arm with that arm alone and its own --out; their
+    records merged in the order run, the speedups derived across processes, and an arm whose
+    process died kept with its exit status instead of being dropped."""
+    import subprocess
+    import fq.bench.policy as bp
+    calls = []
+
+    def fake_run(cmd):
+        calls.append(cmd)
+        arm, out = cmd[cmd.index("--arms") + 1], Path(cmd[cmd.index("--out") + 1])
+        assert cmd[cmd.index("--policy") + 1] == "pi05" and "--seed" in cmd
+        if arm == "fq_w8a8":
+            return subprocess.CompletedProcess(cmd, -9)
+        ms = {"compiled_bf16": 40.0, "fq_w4a4": 32.0}[arm]
+        rec = {"policy": "pi05", "size": "tiny", "device": "cpu", "date": "2026-12-22", "commit": "abc",
+               "partial": False, "arm_order": [arm],
+               "arms": {arm: {"median_ms": ms, "p10_ms": ms - 1, "p90_ms": ms + 1,
+                              "compile_cache": {"file": f"compile-pi05-{arm}-cpu.bin", "loaded": None}}}}
+        (out / "policy-pi05-tiny-cpu-2026-12-22.json").write_text(json.dumps(rec))
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(subprocess, "run", fake_run)
+    res = bp.run_arm_processes("pi05", ["fq_w8a8", "compiled_bf16", "fq_w4a4"], ["--seed", "3"], tmp_path)
+    assert [c[c.index("--arms") + 1] for c in calls] == ["fq_w8a8", "compiled_bf16", "fq_w4a4"]
+    assert len({c[c.index("--out") + 1] for c in calls}) == 3
+    assert list(res["arms"]) == ["fq_w8a8", "compiled_bf16", "fq_w4a4"]
+    assert res["arm_processes"] is True and res["arm_order"] == ["fq_w8a8", "compiled_bf16", "fq_w4a4"]
+    assert "exit status -9" in res["arms"]["fq_w8a8"]["error"]
+    assert res["arms"]["fq_w4a4"]["speedup_vs_compiled"] == pytest.approx(40.0 / 32.0)
+    assert "compile cache compile-pi05-fq_w4a4-cpu.bin: none to install" in bp.table(res)
+    saved = json.loads((tmp_path / "policy-pi05-tiny-cpu-2026-12-22.json").read_text())
+    assert saved["partial"] is False and saved["arms"]["fq_w4a4"]["median_ms"] == 32.0
+    assert "ERROR" in bp.table(res) and "its own process" in bp.table(res)
+    with pytest.raises(ValueError, match="--out"):
+        bp.run_arm_processes("pi05", ["fq_w4a4"], ["--out", "x"], tmp_path)
+
+
+def test_arm_cache_files_are_per_arm_and_fall_back_to_the_policys(tmp_path):
+    from fq.bench.policy import compile_cache_file
+    assert compile_cache_file(tmp_path, "pi05", "NVIDIA H100 80GB HBM3", "fq_w4a4").name == "compile-pi05-fq_w4a4-h100.bin"
+    assert compile_cache_file(tmp_path, "pi05", "NVIDIA H100 80GB HBM3").name == "compile-pi05-h100.bin"
+
+
+@pytest.mark.slow
+def test_policy_main_runs_each_arm_in_its_own_process_on_tiny_cpu(tmp_path):
+    """The command line end to end: two arms, two child processes, one merged record whose
+    arms each carry their own process's wall time and a passing gate."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "fq.bench", "policy", "--policy", "groot_n17", "--size", "tiny",
+                          "--device", "cpu", "--arms", "eager_bf16,fq_w4a4", "--warmup", "1", "--iterations", "2",
+                          "--compile-mode", "none", "--profile-calls", "0", "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=900, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stderr[-3000:]
+    (path,) = tmp_path.glob("policy-groot_n17-tiny-*.json")
+    rec = json.loads(path.read_text())
+    assert rec["arm_processes"] is True and rec["partial"] is False
+    assert list(rec["arms"]) == ["eager_bf16", "fq_w4a4"]
+    for arm in rec["arms"].values():
+        assert "error" not in arm, arm
+        assert arm["process_s"] > arm["build_s"] > 0
+    assert rec["arms"]["fq_w4a4"]["gate"]["pass"]
+    assert "[1/2] eager_bf16" in out.stdout and "[2/2] fq_w4a4" in out.stdout

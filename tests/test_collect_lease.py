@@ -181,3 +181,32 @@ def test_compare_tables_geomean_per_token_count(tmp_path):
     (tmp_path / "b.json").write_text(json.dumps(base))
     (tmp_path / "n.json").write_text(json.dumps(new))
     assert ct.main([str(tmp_path / "b.json"), str(tmp_path / "n.json"), "--fields", "w4a4_us"]) == 0
+
+
+def test_a_lease_without_gpu_txt_takes_the_device_its_policy_records_name(tmp_path):
+    """A policy-only lease before lease.sh wrote gpu.txt in every call: the device comes from its
+    policy records, the one name they agree on; records naming two devices are refused."""
+    device_name = cl.device_name
+    work = tmp_path / "w"
+    (work / "policy").mkdir(parents=True)
+    (work / "policy" / "policy-pi05-h100-2026-12-22.json").write_text(json.dumps({"device": "NVIDIA H100 80GB HBM3"}))
+    assert device_name(work) == "NVIDIA H100 80GB HBM3"
+    (work / "policy-reversed").mkdir()
+    (work / "policy-reversed" / "policy-pi05-h200-2026-12-22.json").write_text(json.dumps({"device": "NVIDIA H200"}))
+    with pytest.raises(FileNotFoundError, match="gpu.txt"):
+        device_name(work)
+
+
+def test_an_arms_own_compile_cache_retires_the_policys_file(tmp_path):
+    """Per-arm files (compile-<policy>-<arm>-<device>.bin, fq.bench policy since 2026-12-22)
+    replace the policy's file of the runs before them in the carry folder; another policy's and
+    another device's files stay."""
+    out, caches = tmp_path / "bench", tmp_path / "lease_in"
+    tgz = _lease(tmp_path)
+    (tmp_path / "compile-pi05-fq_w4a4-h100.bin").write_bytes(b"arm")
+    caches.mkdir()
+    for name in ("compile-pi05-h100.bin", "compile-pi05-h200.bin", "compile-groot_n17-h100.bin"):
+        (caches / name).write_bytes(b"old")
+    cl.collect(tgz, "c", "2026-12-18", out, False, tmp_path / "t", cache_dir=caches)
+    assert sorted(p.name for p in caches.iterdir()) == [
+        "compile-groot_n17-h100.bin", "compile-pi05-fq_w4a4-h100.bin", "compile-pi05-h200.bin"]

@@ -9,6 +9,8 @@ compiled arms wrap the same submodules with torch.compile (CUDA graphs through
 mode="reduce-overhead"). Quantized arms are built with RTN weights and r = 1 for speed (the
 kernels' work does not depend on how codes were chosen: said in the output) and pass a
 correctness gate: their kernel path against the fq reference path on one observation.
+With several arms each runs in a fresh process of its own (``--same-process``: all in this
+one), so that no arm is timed after another arm's compilation.
 
 Per arm it also records ``build_s`` (load + quantize), ``first_call_s`` (the first call, with
 compilation and CUDA-graph capture; ``compile_phase_s`` says which compilation phases took it)
@@ -156,12 +158,15 @@ def compile_phase_seconds(mark: dict[str, int], top: int = 8) -> dict[str, float
     return {k: round(t, 3) for k, t in sorted(spent.items(), key=lambda kv: -kv[1])[:top] if t > 0}
 
 
-def compile_cache_file(directory: Path, policy: str, device_name: str) -> Path:
+def compile_cache_file(directory: Path, policy: str, device_name: str, arm: str | None = None) -> Path:
     """``<directory>/compile-<policy>-<device>.bin``: one portable compile cache per policy and GPU
     (Inductor's cache keys hold the GPU's name, torch's and Triton's versions: another GPU's or
-    another torch's file would only miss)."""
+    another torch's file would only miss). With ``arm``, ``compile-<policy>-<arm>-<device>.bin``:
+    that arm's graphs only, the file :func:`run` reads and writes (the policy's file is what runs
+    before 2026-12-22 wrote, read when an arm has none)."""
     from .kernels import device_slug
-    return Path(directory) / f"compile-{policy}-{device_slug(device_name)}.bin"
+    arm_part = f"-{arm}" if arm else ""
+    return Path(directory) / f"compile-{policy}{arm_part}-{device_slug(device_name)}.bin"
 
 
 def _artifact_counts(info) -> dict[str, int]:
@@ -185,12 +190,21 @@ def load_compile_cache(path: Path) -> dict:
     return {"file": path.name, "loaded": _artifact_counts(info)}
 
 
-def save_compile_cache(path: Path) -> dict | None:
+def save_compile_cache(path: Path, fresh: bool = False) -> dict | None:
     """Writes every compile artifact this process has made or reused so far
     (``torch.compiler.save_cache_artifacts``, gzip) to ``path``, through a temporary name so a
     run cut short leaves the previous file whole; None (and nothing written) when there is none.
-    Returns the file's name, its bytes and what it holds, by kind."""
+    Returns the file's name, its bytes and what it holds, by kind.
+
+    ``fresh``: afterwards forget what was saved, so that the next save holds only what is made
+    or reused after this one. torch 2.11 appends each save's artifacts to the previous ones as a
+    batch of their own, and ``load_cache_artifacts`` keeps only the last batch of each kind: a
+    file saved twice in one process loses the first save's graphs (tests/test_bench_policy.py
+    shows it), so :func:`run` saves each arm's artifacts once, to that arm's file."""
     saved = torch.compiler.save_cache_artifacts()
+    if fresh:
+        from torch.compiler._cache import CacheArtifactManager
+        CacheArtifactManager.clear()
     if saved is None:
         return None
     data, info = saved
@@ -521,7 +535,8 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None,
         guards: str = "all", engine_forwards: bool = True, compile_cache: Path | None = None,
         compile_cache_out: Path | None = None) -> dict:
-    """Every arm on one policy; see the module docstring. ``profile_calls`` = 0 skips the
+    """Every arm on one policy, one after another in this process (:func:`run_arm_processes`
+    runs each in its own); see the module docstring. ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
     own ``compile_model`` sets, and matters for the float32 parts no arm quantizes (pi0.5 keeps
@@ -532,11 +547,12 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     :func:`compile_model` (the same for every compiled arm). ``engine_forwards=False``: lerobot's
     own forwards where the adapter has an engine-style one (GR00T's backbone layout forward), in
     every arm: the A/B of those forwards. ``compile_cache``: a folder holding this policy's
-    portable compile cache for this GPU (:func:`compile_cache_file`), installed before the first
-    arm when present; after each compiled arm the process's artifacts are written to the same
-    name in ``compile_cache_out`` (default: ``compile_cache``), so the next run's first calls skip
-    Inductor's work. A cache that cannot be read is reported under ``compile_cache`` and printed,
-    and the arms compile from nothing; it changes first calls only, never a timed one."""
+    portable compile caches for this GPU, one per arm (:func:`compile_cache_file`), each installed
+    before its arm when present (else the policy's file, once); after each compiled arm what it
+    compiled or reused is written to its file in ``compile_cache_out`` (default: ``compile_cache``),
+    so the next run's first calls skip Inductor's work. A cache that cannot be read is reported
+    under the arm's ``compile_cache`` and printed, and the arm compiles from nothing; it changes
+    first calls only, never a timed one."""
     from ..adapters.registry import get_adapter
     from ..policies.build import make_noise, make_observation, sample_actions
     from ..qlinear import SiteWeightOnly, fuse_site_gemms, kernel_reference_agreement, set_backend
@@ -562,21 +578,25 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
     result["guards"] = guards
     result["engine_forwards"] = engine_forwards
     result["compile_targets"] = [target_name(p, m) for p, m in targets]
-    cache_out = None
-    if compile_cache is not None:
-        cache_in = compile_cache_file(compile_cache, policy, result["device"])
-        cache_out = compile_cache_file(compile_cache_out or compile_cache, policy, result["device"])
-        result["compile_cache"] = {"file": cache_in.name, "loaded": None}
-        if cache_in.exists():
-            try:
-                result["compile_cache"] = load_compile_cache(cache_in)
-            except ValueError as e:
-                result["compile_cache"]["load_error"] = str(e)
-                print(f"compile cache not used: {e}", flush=True)
+    policy_cache_loaded = False
     for arm in arms:
         if arm not in ARMS:
             raise ValueError(f"unknown arm '{arm}'; arms: {', '.join(ARMS)}")
         rec: dict = {}
+        cache_out = None
+        if compile_cache is not None and arm != "eager_bf16" and compile_mode != "none":
+            cache_in = compile_cache_file(compile_cache, policy, result["device"], arm)
+            if not cache_in.exists() and not policy_cache_loaded:  # a file of the runs before per-arm files
+                cache_in = compile_cache_file(compile_cache, policy, result["device"])
+                policy_cache_loaded = True
+            cache_out = compile_cache_file(compile_cache_out or compile_cache, policy, result["device"], arm)
+            rec["compile_cache"] = {"file": cache_in.name, "loaded": None}
+            if cache_in.exists():
+                try:
+                    rec["compile_cache"] = load_compile_cache(cache_in)
+                except ValueError as e:
+                    rec["compile_cache"]["load_error"] = str(e)
+                    print(f"compile cache not used: {e}", flush=True)
         try:
             t_build = time.perf_counter()
             torch.manual_seed(seed)
@@ -646,7 +666,7 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 rec["compile_stats"] = compile_stats()
                 rec["compile_phase_s"] = compile_phase_seconds(time_mark)
                 if cache_out is not None:  # after every compiled arm: a later arm's time-out keeps this one's
-                    result["compile_cache"]["written"] = save_compile_cache(cache_out)
+                    rec["compile_cache"]["written"] = save_compile_cache(cache_out, fresh=True)
             if dev.type == "cuda":
                 rec["peak_gpu_memory_MiB"] = torch.cuda.max_memory_allocated() / 2 ** 20
             rec["param_bf16_MB"] = sum(p.numel() for p in model.parameters()) * 2 / 1e6
@@ -668,6 +688,61 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         print(json.dumps({arm: result["arms"][arm]}, default=str)[:400], flush=True)
         _write(result, out_dir, partial=arm != arms[-1])  # nothing measured is lost if a later arm dies
     _derive(result)
+    _write(result, out_dir, partial=False)
+    print(table(result))
+    return result
+
+
+def run_arm_processes(policy: str, arms: list[str], child_args: list[str], out_dir: Path | None) -> dict:
+    """Every arm in a fresh Python process of its own, one after another in the order given
+    (``python -m fq.bench policy --arms <arm> <child_args>``), merged into one record, as
+    :func:`run` writes it, with ``"arm_processes": true``. Timed in one process, the second arm
+    of a pair ran 3.3-5.5 ms slower than it did when timed first (pi0.5 on the H100, 2026-12-22:
+    the host-bound denoising loop after the first arm's compile workers, allocations and
+    caches); a process per arm leaves each arm only its own. The GPU, its clocks and the
+    Inductor cache folder on disk stay shared. An arm whose process ends without a record is
+    kept with an ``error`` naming its exit status; the merged record is rewritten after every
+    arm. ``child_args`` must not name ``--arms`` or ``--out``."""
+    import subprocess
+    import sys
+    import tempfile
+    for flag in ("--arms", "--out", "--policy"):
+        if any(a == flag or a.startswith(flag + "=") for a in child_args):
+            raise ValueError(f"run_arm_processes sets {flag} itself; child_args has it: {child_args}")
+    result: dict | None = None
+    failed: dict[str, dict] = {}
+    for i, arm in enumerate(arms):
+        if arm not in ARMS:
+            raise ValueError(f"unknown arm '{arm}'; arms: {', '.join(ARMS)}")
+        with tempfile.TemporaryDirectory(prefix=f"fq-policy-{arm}-") as tmp:
+            cmd = [sys.executable, "-m", "fq.bench", "policy", "--policy", policy, "--arms", arm,
+                   "--out", tmp, *child_args]
+            print(f"[{i + 1}/{len(arms)}] {arm}: its own process", flush=True)
+            t = time.perf_counter()
+            rc = subprocess.run(cmd).returncode
+            wall = time.perf_counter() - t
+            found = sorted(Path(tmp).glob(f"policy-{policy}*.json"))
+            child = json.loads(found[0].read_text()) if found else None
+        if child is None or arm not in child.get("arms", {}):
+            rec = {"error": f"the arm's process ended (exit status {rc}) without a record"}
+        else:
+            rec = child["arms"][arm]
+            if result is None:
+                result = {k: v for k, v in child.items() if k not in ("arms", "partial")}
+                result.update(arm_processes=True, arm_order=list(arms), arms={})
+        rec["process_s"] = wall
+        if result is None:
+            failed[arm] = rec
+            print(f"{arm}: {rec['error']}", flush=True)
+            continue
+        result["arms"].update(failed)
+        failed.clear()
+        result["arms"][arm] = rec
+        _derive(result)
+        _write(result, out_dir, partial=i != len(arms) - 1)
+    if result is None:
+        raise RuntimeError(f"{policy}: no arm's process wrote a record ({failed})")
+    result["arms"].update(failed)
     _write(result, out_dir, partial=False)
     print(table(result))
     return result
@@ -734,13 +809,14 @@ def table(result: dict) -> str:
             lines.append(f"{a}: {cs['cudagraph_skips']} compiled graph(s) skipped CUDA-graph capture, "
                          f"{cs['cudagraph_partitions']} capture partition(s), "
                          f"{cs.get('cudagraph_non_static_inputs', 0)} non-static input(s) of the recorded graphs")
-    cc = result.get("compile_cache")
-    if cc:
+    for cc in [r["compile_cache"] for r in result["arms"].values() if r.get("compile_cache")]:
         w = cc.get("written")
         lines.append(f"compile cache {cc['file']}: "
                      + (f"not used ({cc['load_error']})" if "load_error" in cc else
                         f"installed {cc['loaded']}" if cc.get("loaded") else "none to install")
-                     + (f"; written, {w['bytes'] / 1e6:.1f} MB {w['saved']}" if w else ""))
+                     + (f"; written {w['file']}, {w['bytes'] / 1e6:.1f} MB {w['saved']}" if w else ""))
+    if result.get("arm_processes"):
+        lines.append("each arm timed in its own process, in the order listed")
     if "compilation_share_of_reduction" in result:
         lines.append(f"compilation explains {result['compilation_share_of_reduction']:.0%} of the eager-to-W4A4 reduction")
     lines += component_table(result)
@@ -838,8 +914,24 @@ def main(argv=None) -> int:
                    help="folder of portable compile caches (compile-<policy>-<device>.bin): installed before the "
                         "first arm, rewritten after each compiled arm (first calls only; no timed call changes)")
     p.add_argument("--compile-cache-out", default="", help="write the compile cache here instead (default: --compile-cache)")
+    p.add_argument("--same-process", action="store_true",
+                   help="time every arm in this process, one after another (default with several arms: a fresh "
+                        "process per arm, so no arm runs after another's compile workers, caches and allocations)")
     a = p.parse_args(argv)
-    run(a.policy, a.arms.split(","), size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
+    arms = a.arms.split(",")
+    if len(arms) > 1 and not a.same_process:
+        child = ["--size", a.size, "--device", a.device, "--seed", str(a.seed), "--compile-mode", a.compile_mode,
+                 "--fp32-matmul", a.fp32_matmul, "--compile-scope", a.compile_scope,
+                 "--compile-backend", a.compile_backend, "--guards", a.guards, "--profile-calls", str(a.profile_calls)]
+        for flag, value in (("--warmup", a.warmup), ("--iterations", a.iterations), ("--trace-dir", a.trace_dir),
+                            ("--compile-cache", a.compile_cache), ("--compile-cache-out", a.compile_cache_out)):
+            if value not in (None, ""):
+                child += [flag, str(value)]
+        if a.stock_forwards:
+            child.append("--stock-forwards")
+        run_arm_processes(a.policy, arms, child, Path(a.out))
+        return 0
+    run(a.policy, arms, size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
         fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope, guards=a.guards,
         engine_forwards=not a.stock_forwards, profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None,

@@ -33,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from fq.bench.kernels import device_slug, sweep_summary, write_tuning  # noqa: E402
+from fq.bench.policy import ARMS  # noqa: E402
 from fq.kernels import TUNING_DIR, read_tuning  # noqa: E402
 
 
@@ -50,10 +51,15 @@ def free_name(dest: Path) -> Path:
 
 
 def device_name(work: Path) -> str:
-    """The GPU's name from the lease's gpu.txt (nvidia-smi csv: a header, then name, cc, ...)."""
+    """The GPU's name from the lease's gpu.txt (nvidia-smi csv: a header, then name, cc, ...), or,
+    from a lease before lease.sh wrote one in every call, the "device" of its policy records."""
     gpu = work / "gpu.txt"
     if not gpu.is_file():
-        raise FileNotFoundError(f"{gpu}: the lease wrote no gpu.txt (did its test part run?)")
+        named = {json.loads(p.read_text()).get("device") for p in sorted(work.glob("*/policy-*.json"))} - {None}
+        if len(named) == 1:
+            return named.pop()
+        raise FileNotFoundError(f"{gpu}: the lease wrote no gpu.txt"
+                                + (f" and its policy records name {sorted(named)}" if named else ""))
     lines = [ln for ln in gpu.read_text().splitlines() if ln.strip() and not ln.startswith("name")]
     if not lines:
         raise ValueError(f"{gpu}: no device line")
@@ -155,6 +161,11 @@ def collect(tgz: Path, commit: str, date: str, out: Path, ship_table: bool = Fal
         cache_dir.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(c, cache_dir / c.name)
         filed.append(cache_dir / c.name)
+        # an arm's own file (compile-<policy>-<arm>-<device>.bin) supersedes the policy's file of
+        # the runs before them, which would only take carry space (.lease_in travels whole)
+        own = re.fullmatch(rf"compile-(?P<policy>[a-z0-9_]+)-(?:{'|'.join(ARMS)})-(?P<dev>[a-z0-9_]+)\.bin", c.name)
+        if own:
+            (cache_dir / f"compile-{own['policy']}-{own['dev']}.bin").unlink(missing_ok=True)
     return filed
 
 

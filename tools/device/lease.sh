@@ -3,7 +3,8 @@
 # (tools/device/fetch_wheels.sh) and a build (kernels/build.sh --arch sm_90) carried:
 #   FQ_COMMIT=<hash> tools/device/lease.sh [SECONDS]       (default 560)
 # 1. the smoke run and the GPU tests (kernels/tools/device_session.sh test; PARTS with "smoke"
-#    instead of "tests": the smoke run alone, so a kind that faults stays out of the sweep);
+#    instead of "tests": the smoke run alone, so a kind that faults stays out of the sweep; TESTS_K: a
+#    pytest -k selection of the GPU tests);
 # 2. the dispatch-table sweep of the policies' GEMMs at their token counts, 50 and 41 first, then
 #    the W4A16 modulation GEMVs (tools/device/tune_dispatch.sh -> tuning.json);
 #    (merged into the table shipped for this GPU, if any: TABLE names another start; "mainsweep"
@@ -37,9 +38,11 @@ lease_out="$OUT"  # what comes back beside lease.tgz (the parts below run with t
 source tools/device/call.sh
 call_begin "$WORK" 10
 parts=" ${PARTS:-tests sweep policy guards layout} "
+# the GPU's name for collect_lease.py, whatever the parts (the test and smoke parts rewrite it)
+nvidia-smi --query-gpu=name,compute_cap,driver_version,clocks.sm,clocks.mem --format=csv > "$WORK/gpu.txt" 2>&1
 policies="${POLICIES:-groot_n17 pi05}"
 if [[ "$parts" == *" tests "* ]]; then
-  OUT="$WORK" TEST_TIMEOUT=100 timeout 150 kernels/tools/device_session.sh test
+  OUT="$WORK" TEST_TIMEOUT=100 timeout 150 kernels/tools/device_session.sh test ${TESTS_K:+-k "$TESTS_K"}
   echo "tests done at $(( $(date +%s) - t0 ))s"
 elif [[ "$parts" == *" smoke "* ]]; then  # the smoke run alone: a faulting kind stays out of the sweep
   OUT="$WORK" timeout 120 kernels/tools/device_session.sh smoke

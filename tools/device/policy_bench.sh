@@ -4,9 +4,11 @@
 # Builds the kernels if needed, then runs the whole-policy latency protocol (python -m fq.bench
 # policy, all five arms) for each policy; the JSON (rewritten after every arm) and logs go to $OUT.
 # ARMS, BUDGET_S (seconds for all policies, default 540), EXTRA (more bench flags) and SHAPES may be set.
-# Compile caches: each policy's compile-<policy>-<device>.bin in COMPILE_CACHE_IN (default .lease_in,
-# carried from the workstation) is installed before its first arm, and the process's artifacts are
-# written to COMPILE_CACHE_OUT (default $OUT) after each compiled arm (fq.bench policy --compile-cache).
+# Each arm runs in a fresh process of its own (fq.bench policy's default with several arms; EXTRA=
+# --same-process: all in one). Compile caches: each arm's compile-<policy>-<arm>-<device>.bin in
+# COMPILE_CACHE_IN (default .lease_in, carried from the workstation; else the policy's
+# compile-<policy>-<device>.bin) is installed before it runs, and its process's artifacts are
+# written to COMPILE_CACHE_OUT (default $OUT) after the arm (fq.bench policy --compile-cache).
 # Each arm's profiled call is also written as a Chrome trace, $OUT/trace-<policy>-<arm>.json.gz.
 # Then, with the time left, the fq arms' GEMM launches are timed shape by shape (python -m fq.bench
 # kernels --policy-shapes).
