@@ -170,11 +170,14 @@ def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
             raise KernelTuningError(f"{where}: a W4A16 entry (bits 16) takes kind 1 or 9 (lean), got {ints[4]}")
         if min(ints[1:4]) <= 0:
             raise KernelTuningError(f"{where}: M, K and N must be positive")
-        if not 1 <= ints[4] <= 10:
-            raise KernelTuningError(f"{where}: unknown kernel kind {ints[4]} (linear_cfg kinds are 1-10)")
-        if ints[4] == 10 and ints[0] != 4:
-            raise KernelTuningError(f"{where}: kind 10 (register-A wgmma) takes INT4 weights only (bits 4), "
+        if not 1 <= ints[4] <= 11:
+            raise KernelTuningError(f"{where}: unknown kernel kind {ints[4]} (linear_cfg kinds are 1-11)")
+        if ints[4] in (10, 11) and ints[0] != 4:
+            raise KernelTuningError(f"{where}: kind {ints[4]} (register-A wgmma) takes INT4 weights only (bits 4), "
                                     f"got bits {ints[0]}")
+        if ints[4] == 11 and ints[8] > 1:
+            raise KernelTuningError(f"{where}: kind 11 (the persistent register-A wgmma) takes no split, "
+                                    f"got split {ints[8]}")
         if ints[8] and (ints[0] == 16 or ints[4] not in (3, 4, 7, 10)):
             raise KernelTuningError(f"{where}: 'split' is the wgmma kinds' (3, 4, 7, 10); the small-M kernel's "
                                     f"split is p[2] (got split {ints[8]} with kind {ints[4]})")

@@ -120,3 +120,7 @@ def test_ra_cfgs_take_the_token_tiles_the_batch_needs_and_split_where_the_machin
         if len(c) == 5:
             tiles = -(-256 // c[3]) * -(-4096 // (64 * c[2]))  # counted again, by hand
             assert tiles < 132 and tiles * c[4] <= 264 and 2048 // 128 >= 2 * c[4]
+    # the persistent form (kind 11) only where a CTA gets several tiles: 1024 x 12288 in 128-row
+    # tiles is 96 tile columns, 4-16 token tiles; at 256 tokens N = 4096 fills at most one wave
+    assert [c for c in ra_cfgs(1024, 2048, 12288, 132) if c[0] == 11] == [(11, 1, 2, 64), (11, 1, 2, 128), (11, 1, 2, 256)]
+    assert [c for c in ra_cfgs(712, 2048, 2048, 132) if c[0] == 11] == [(11, 1, 2, 64)]  # 192, 96, 48 tiles

@@ -105,3 +105,38 @@ def test_every_heuristic_choice_names_a_kernel_the_build_has(lib):
         bits, wg, s4 = q[0], q[5], q[6]
         assert cfg[0] in ((1, 3, 10) if wg else ((2,) if bits == 4 and s4 else (1,))), (q, cfg)
         assert cfg[0] != 10 or bits == 4, (q, cfg)
+
+
+ROWS = r"""
+import json, sys, torch
+torch.ops.load_library(sys.argv[1])
+out = []
+for row in json.loads(sys.stdin.read()):
+    try:
+        torch.ops.fq.set_tuning("row-check", row)
+        out.append("")
+    except RuntimeError as e:
+        out.append(str(e).splitlines()[0])
+print(json.dumps(out))
+"""
+
+
+def test_table_rows_name_the_persistent_and_three_warpgroup_instances(lib):
+    """The row check of a dispatch table (fq::set_tuning) knows kind 11, the persistent register-A
+    tiles (two warpgroups, 64 / 128 / 256 tokens, no split, INT4), and kind 10's three-warpgroup
+    tiles (64 / 128 tokens, split-K allowed): what the sweeps may write, the build must launch."""
+    rows = [[4, 712, 2048, 2048, 11, 1, 2, bt, 0] for bt in (64, 128, 256)]
+    rows += [[4, 712, 2048, 2048, 10, 1, 3, bt, 0] for bt in (64, 128)] + [[4, 167, 2048, 2048, 10, 1, 3, 128, 4]]
+    bad = [[4, 712, 2048, 2048, 11, 1, 2, 128, 2],   # a split
+           [4, 712, 2048, 2048, 11, 1, 1, 128, 0],   # one warpgroup
+           [4, 712, 2048, 2048, 11, 1, 2, 48, 0],    # no 48-token persistent tile
+           [8, 712, 2048, 2048, 11, 1, 2, 128, 0],   # INT8 weights
+           [4, 712, 2048, 2048, 10, 1, 3, 256, 0]]   # three warpgroups hold at most 128 tokens
+    r = subprocess.run([sys.executable, "-c", ROWS, str(lib)], input=json.dumps(rows + bad),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads(r.stdout.strip().splitlines()[-1])
+    assert got[:len(rows)] == [""] * len(rows), got
+    says = got[len(rows):]
+    assert "takes no split" in says[0] and all(says[1:]), says
+    assert "INT4 weights only" in says[3] and "no such wgmma tile" in says[4], says

@@ -252,16 +252,21 @@ def wgmma_split_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
     return out
 
 
-RA_TILES = tuple((1, wgn, bt) for bt in (16, 32, 48, 64, 128, 256) for wgn in (1, 2))  # kind 10: (1, wgn, tokens)
+RA_TILES = (tuple((1, wgn, bt) for bt in (16, 32, 48, 64, 128, 256) for wgn in (1, 2))  # kind 10: (1, wgn, tokens)
+            + ((1, 3, 64), (1, 3, 128)))  # three consumer warpgroups: 192 weight rows a CTA
 
 
 def ra_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
     """Configurations of the register-A wgmma kernel (kind 10, INT4 weights): the token tiles
     (16-256 per CTA) that hold the batch without a whole idle 64-token block (below 64 tokens only
     those that hold it in one tile), unsplit, and split-K where the unsplit tiles fill less than
-    one wave (as :func:`wgmma_split_cfgs`)."""
+    one wave (as :func:`wgmma_split_cfgs`); and the persistent form (kind 11, two warpgroups, 64,
+    128 or 256 tokens) where the tiles outnumber the SMs, so that a CTA has more than one."""
     chunks = (K + 127) // 128
     out = []
+    for bt in (64, 128, 256):
+        if bt < M + 64 and -(-M // bt) * -(-N // 128) > sms:
+            out.append((11, 1, 2, bt))
     for p in RA_TILES:
         _, wgn, bt = p
         if bt >= M + 64 or (bt < 64 and bt < M):  # more tokens than needed, or small tiles side by side
@@ -339,7 +344,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=(), with_prologue=False):
                 ref = integer_linear(C, D, w4_first if bits == 4 else W8[0], s, b).to(torch.bfloat16)
                 cands = []
                 for kind, p0, p1, p2, *rest in cfgs:
-                    if kind in (7, 10) and bits == 8:  # nothing to unpack (7: kind 3's kernel); 10: INT4 only
+                    if kind in (7, 10, 11) and bits == 8:  # nothing to unpack (7: kind 3's kernel); 10, 11: INT4 only
                         continue
                     p3 = rest[0] if rest else 0
 

@@ -70,7 +70,8 @@ cudaError_t launch_skinny(const GemmArgs& g, int wbits, bool s4, SkinnyCfg cfg, 
 // warpgroup, read from the packed tile into registers; tokens on its N side from shared memory):
 // CTA tile bn tokens x 64 * wgn weight rows, (wgn, bn) in {1, 2} x {16, 32, 48, 64, 128, 256}, wgm = 1,
 // cm = 1.
-struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; int split = 1; bool ra = false; };
+// ra: the register-A kernel (kind 10); persist: its persistent form (kind 11, split 1 only)
+struct WgmmaCfg { int wgm, wgn, bn; int cm = 1; bool unpackers = false; int split = 1; bool ra = false; bool persist = false; };
 bool wgmma_has_instance(WgmmaCfg c);  // the tile, cluster and split exist (any wbits)
 size_t wgmma_workspace_words(int M, int N, WgmmaCfg c);
 size_t wgmma_tiles(int M, int N, WgmmaCfg c);

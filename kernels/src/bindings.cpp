@@ -112,11 +112,12 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
 // same with the native s4 MMA (tests of the sm_8x path), 8 kind 5 with a ring twice as deep.
 // 7 wgmma with INT4 unpacked by producer-warpgroup warps (version 4), 9 kind 1 with the lean stage
 // issue (per-thread copy pointers computed once; INT4 through the s8 MMA), 10 wgmma with the INT4
-// weights as the register operand (weight rows on wgmma's M side; INT4 only). Auto dispatch uses
+// weights as the register operand (weight rows on wgmma's M side; INT4 only), 11 kind 10's
+// persistent form (one CTA per SM walking the tiles; two warpgroups, 64-256 tokens, no split). Auto dispatch uses
 // kinds 1, 3 and, for INT4 above 64 tokens and at wide outputs or long K below, 10 (auto_choice);
 // the others are chosen explicitly or by a dispatch table until a sweep shows where they win
 // (docs/kernels.md).
-// p0..p2: small-M (nt, wr, split), wgmma (wgm, wgn, bn), or for kind 10 (1, wgn, tokens per CTA);
+// p0..p2: small-M (nt, wr, split), wgmma (wgm, wgn, bn), or for kinds 10, 11 (1, wgn, tokens per CTA);
 // p3: the wgmma kinds' split-K (0: none).
 // Tuned on the H100 sweeps (docs/kernels.md, "Dispatch"; results/bench/sweep-h100-2026-12-14.json).
 // Small M: 32-row CTAs (wr = 2) by default; 64-row CTAs (wr = 4) where the grid has rows to spare
@@ -296,6 +297,17 @@ fqk::SkinnyCfg resident_cfg(fqk::SkinnyCfg c, int64_t kind, int64_t p0, int64_t 
   return c;
 }
 
+// What a wgmma kind (3, 4, 7, 10, 11) says of its configuration beside the tile: 4 clusters of two
+// CTAs, 7 unpacker warps, 10 and 11 the register-A kernel (11 its persistent form); p3 the split
+// (0: none). One place for the table's row check and for linear_impl.
+void set_wgmma_kind(fqk::WgmmaCfg& c, int64_t kind, int64_t p3) {
+  c.cm = kind == 4 ? 2 : 1;
+  c.unpackers = kind == 7;
+  c.ra = kind == 10 || kind == 11;
+  c.persist = kind == 11;
+  c.split = p3 > 0 ? static_cast<int>(p3) : 1;
+}
+
 // Why a table row (bits, M, K, N, kind, p0, p1, p2, p3) names no launchable configuration, or "":
 // the instance must exist (the launchers' own lists), and a split only where the kind takes one.
 std::string tuned_row_problem(const int64_t* r) {
@@ -324,13 +336,11 @@ std::string tuned_row_problem(const int64_t* r) {
       return "the resident kernel cannot hold M tokens (at most 8 nt) and K's codes in shared memory";
     return "";
   }
-  // kinds 3, 4, 7, 10: wgmma, p = wgm, wgn, bn (kind 10: 1, wgn, tokens); p3 the split
-  if (kind == 10 && bits != 4) return "kind 10 (register-A wgmma) takes INT4 weights only";
+  // kinds 3, 4, 7, 10, 11: wgmma, p = wgm, wgn, bn (kinds 10 and 11: 1, wgn, tokens); p3 the split
+  if ((kind == 10 || kind == 11) && bits != 4) return "kinds 10 and 11 (register-A wgmma) take INT4 weights only";
+  if (kind == 11 && p3 > 1) return "kind 11 (the persistent register-A wgmma) takes no split";
   fqk::WgmmaCfg c{static_cast<int>(p0), static_cast<int>(p1), static_cast<int>(p2)};
-  c.cm = kind == 4 ? 2 : 1;
-  c.unpackers = kind == 7;
-  c.ra = kind == 10;
-  c.split = p3 > 0 ? static_cast<int>(p3) : 1;
+  set_wgmma_kind(c, kind, p3);
   if (!fqk::wgmma_has_instance(c)) return "no such wgmma tile (or split-K with a cluster)";
   if (c.split > chunks) return "the split exceeds the 128-channel chunks of K";
   return "";
@@ -353,7 +363,7 @@ int64_t set_tuning(std::string device, at::IntArrayRef rows) {
     TORCH_CHECK(r[0] != 16 || r[4] == 1 || r[4] == 9, "fq::set_tuning: row ", i / 9,
                 ": a W4A16 entry takes kind 1 or 9, got ", r[4]);
     TORCH_CHECK(r[1] > 0 && r[2] > 0 && r[3] > 0, "fq::set_tuning: row ", i / 9, ": M, K, N must be positive");
-    TORCH_CHECK(r[4] >= 1 && r[4] <= 10, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
+    TORCH_CHECK(r[4] >= 1 && r[4] <= 11, "fq::set_tuning: row ", i / 9, ": unknown kernel kind ", r[4]);
     const std::string bad = tuned_row_problem(r);
     TORCH_CHECK(bad.empty(), "fq::set_tuning: row ", i / 9, " (bits ", r[0], ", M ", r[1], ", K ", r[2], ", N ", r[3],
                 ", kind ", r[4], ", p ", r[5], " ", r[6], " ", r[7], ", split ", r[8], "): ", bad);
@@ -526,18 +536,18 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     TORCH_CHECK(fqk::skinny_resident_fits(g.M, g.K, wb, c), name, ": the resident-activation kernel takes M <= ",
                 c.nt * 8, " and K with its codes in shared memory (M=", M, ", K=", Kp, ", nt=", c.nt, ", wr=", c.wr, ")");
     check_cuda(fqk::launch_skinny_resident(g, wb, native_s4 || (kind == 6 && wbits == 4), c, stream, pdl), name);
-  } else if (kind == 3 || kind == 4 || kind == 7 || kind == 10) {
+  } else if (kind == 3 || kind == 4 || kind == 7 || kind == 10 || kind == 11) {
     TORCH_CHECK(wgmma_ok(codes), name, ": the wgmma kernel needs an sm_90 device and an sm_90 build");
-    TORCH_CHECK(kind != 10 || wbits == 4, name, ": kind 10 (register-A wgmma) takes INT4 weights only");
-    // kind 10 starts from its widest tile (2 warpgroups x 64 rows, 128 tokens), the others from the heuristic
-    fqk::WgmmaCfg c = kind == 10 ? fqk::WgmmaCfg{1, 2, 128} : wgmma_auto(M, N, Kp, sms, wb);
+    TORCH_CHECK((kind != 10 && kind != 11) || wbits == 4, name, ": kind ", kind,
+                " (register-A wgmma) takes INT4 weights only");
+    TORCH_CHECK(kind != 11 || p3 <= 1, name, ": kind 11 (the persistent register-A wgmma) takes no split (p3=", p3, ")");
+    // kinds 10 / 11 start from the widest tile (2 warpgroups x 64 rows, 128 tokens), the others from the heuristic
+    const bool ra = kind == 10 || kind == 11;
+    fqk::WgmmaCfg c = ra ? fqk::WgmmaCfg{1, 2, 128} : wgmma_auto(M, N, Kp, sms, wb);
     if (p0 > 0) c.wgm = static_cast<int>(p0);
     if (p1 > 0) c.wgn = static_cast<int>(p1);
     if (p2 > 0) c.bn = static_cast<int>(p2);
-    c.cm = kind == 4 ? 2 : 1;
-    c.unpackers = kind == 7;
-    c.ra = kind == 10;
-    c.split = p3 > 0 ? static_cast<int>(p3) : 1;  // an explicit tile runs unsplit unless p3 says
+    set_wgmma_kind(c, kind, p3);  // an explicit tile runs unsplit unless p3 says
     TORCH_CHECK(c.split <= (Kp + 127) / 128 && (c.split == 1 || c.cm == 1), name,
                 ": wgmma split-K takes at most one CTA per 128-channel chunk and no cluster (split=", c.split,
                 ", K=", Kp, ", kind=", kind, ")");

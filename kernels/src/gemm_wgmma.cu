@@ -30,6 +30,7 @@
 #include <cudaTypedefs.h>
 
 #include <type_traits>
+#include <utility>
 
 #include "api.h"
 #include "common.cuh"
@@ -538,9 +539,16 @@ cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaS
 // the version-3 kernel's per-stage costs at medium M (docs/kernels.md). The accumulator is
 // (weight row, token), so the epilogue writes the transpose of the version-3 kernel's: the same
 // epi_int per element, the same bits.
-template <int WGN, int BT>
+// Persistent variant (P, kind 11): a grid of at most one CTA per SM walks the tiles t = blockIdx.x,
+// blockIdx.x + gridDim.x, ... (token tiles fastest, so CTAs running at once share weight rows in
+// L2); the producer runs on into the next tile's stages while the consumers finish the last one,
+// and the ring's slots and phases count on across tiles. The epilogue then cannot borrow the ring:
+// it stages 64 tokens at a time in a region of its own, outside it.
+template <int WGN, int BT, bool P = false>
 struct RaTr {
-  static_assert(WGN == 1 || WGN == 2, "consumer warpgroups along the weight rows");
+  static_assert(WGN >= 1 && WGN <= 3, "consumer warpgroups along the weight rows");
+  static_assert(!P || WGN == 2, "the persistent tiles have two consumer warpgroups");
+  static_assert(WGN < 3 || BT <= 128, "three consumers: their accumulators must fit 152 registers a thread");
   static_assert(BT == 16 || BT == 32 || BT == 48 || BT == 64 || BT == 128 || BT == 256, "tokens per CTA");
   static constexpr int NC = WGN;
   static constexpr int NTH = 128 * (NC + 1);
@@ -549,21 +557,35 @@ struct RaTr {
   static constexpr int ACT_BYTES = BT * 128;          // one 128-channel chunk of BT tokens
   static constexpr int W_BYTES = BNT * 64;            // packed INT4 rows of the chunk
   static constexpr int STAGE = ACT_BYTES + W_BYTES;   // a multiple of 1024: slots stay 1024-aligned
-  static constexpr int BUDGET = 200 * 1024;
+  // Epilogue staging: float32 [token][row] per consumer warpgroup, 68 floats a token (64 rows + 4:
+  // the four token pairs of a quad's stores land in different banks); all BT tokens in the drained
+  // ring, or (P) 64 at a time in EPI_OWN bytes after it.
+  static constexpr int EPI_LD = 68;
+  static constexpr int EPI_T = P ? 64 : BT;
+  static constexpr int EPI_BYTES = EPI_T * EPI_LD * 4;
+  static constexpr int EPI_OWN = P ? NC * EPI_BYTES : 0;  // a multiple of 1024 (17 KB a consumer)
+  static constexpr int BUDGET = 200 * 1024 - EPI_OWN;
   static constexpr int S0 = BUDGET / STAGE;
   static constexpr int STAGES = S0 > 8 ? 8 : (S0 < 2 ? 2 : S0);
   static constexpr int BAR_BYTES = 2 * STAGES * 8;    // full[STAGES], empty[STAGES]
-  static constexpr int SMEM = STAGES * STAGE + 1024 + BAR_BYTES;
+  static constexpr int SMEM = STAGES * STAGE + EPI_OWN + 1024 + BAR_BYTES;
   static constexpr int ACC = BT / 2;
   // stages a consumer converts and issues between two waits for its wgmmas (2 where n <= 64)
   static constexpr int SB = BT <= 64 ? 2 : 1;
   static_assert(STAGES >= 2 * SB, "a batch's successor is loaded before the batch is released");
-  // Epilogue staging in the drained ring: float32 [token][row] per consumer warpgroup, 68 floats
-  // a token (64 rows + 4: the four token pairs of a quad's stores land in different banks).
-  static constexpr int EPI_LD = 68;
-  static constexpr int EPI_BYTES = BT * EPI_LD * 4;
-  static_assert(NC * EPI_BYTES <= STAGES * STAGE, "the epilogue tile fits the ring");
+  static_assert(P || NC * EPI_BYTES <= STAGES * STAGE, "the epilogue tile fits the ring");
+  static_assert(BT % EPI_T == 0 && EPI_OWN % 1024 == 0, "whole staging pieces");
 };
+
+// f(integral_constant<int, I>) for I = 0 .. N-1, in order (compile-time indices into registers)
+template <typename F, int... I>
+FQ_DEV void static_for_impl(F&& f, std::integer_sequence<int, I...>) {
+  (f(std::integral_constant<int, I>{}), ...);
+}
+template <int N, typename F>
+FQ_DEV void static_for(F&& f) {
+  static_for_impl(f, std::make_integer_sequence<int, N>{});
+}
 
 // This thread's A fragment registers {row g, row g + 8} x {k 4t.., k 16 + 4t..} of one k32 step
 // from the 16-byte packed pieces of its two rows (v0: row g, v1: row g + 8).
@@ -575,23 +597,30 @@ FQ_DEV void ra_fragment(uint4 v0, uint4 v1, int t, uint32_t (&a)[4]) {
   unpack8_x16(x1, a[1], a[3]);
 }
 
-template <int WGN, int BT>
+template <int WGN, int BT, bool P>
 __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     wgmma_ra_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW,
                     int split, int* __restrict__ ws, int* __restrict__ ctr) {
 #if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
-  using C = RaTr<WGN, BT>;
+  using C = RaTr<WGN, BT, P>;
   constexpr int STAGES = C::STAGES;
   extern __shared__ uint8_t smem_raw[];
   __shared__ int s_last;
   const uint32_t base = (smem_u32(smem_raw) + 1023u) & ~1023u;
-  const uint32_t bar_base = base + STAGES * C::STAGE;  // full[s] at +8s, empty[s] at +8(STAGES+s)
+  // ring, then (P) the epilogue's own staging, then full[s] at +8s, empty[s] at +8(STAGES+s)
+  const uint32_t bar_base = base + STAGES * C::STAGE + C::EPI_OWN;
 
   const int tid = threadIdx.x;
   const int wg = tid >> 7;
   const int M = g.M, N = g.N, K = g.K;
-  const int m0 = blockIdx.x * BT;      // tokens
-  const int n0 = blockIdx.y * C::BNT;  // weight rows
+  // This CTA's tiles: its one (blockIdx.x: tokens, blockIdx.y: weight rows), or (P) tiles
+  // tile0, tile0 + tstep, ... of the mt x nt, token tiles fastest.
+  const int mt = (M + BT - 1) / BT;
+  const int ntiles = P ? mt * ((N + C::BNT - 1) / C::BNT) : 1;
+  const int tile0 = P ? static_cast<int>(blockIdx.x) : 0;
+  const int tstep = P ? static_cast<int>(gridDim.x) : 1;
+  auto tile_m0 = [&](int t) { return P ? (t % mt) * BT : static_cast<int>(blockIdx.x) * BT; };         // tokens
+  auto tile_n0 = [&](int t) { return P ? (t / mt) * C::BNT : static_cast<int>(blockIdx.y) * C::BNT; };  // weight rows
   const int K_all = (K + 127) / 128;
   const int rank = blockIdx.z;
   const int c0 = (rank * K_all) / split;
@@ -608,28 +637,38 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
 
   if (wg == 0) {
     // ------------------------------- producer ----------------------------------------------------
-    if constexpr (C::NC == 2) setmaxnreg_dec<40>();
+    if constexpr (C::NC >= 2) setmaxnreg_dec<40>();
     if (tid == 0) {
       tma_prefetch_desc(&tmA);
       tma_prefetch_desc(&tmW);
-      const int n_first = KC < STAGES ? KC : STAGES;
-      for (int s = 0; s < n_first; ++s) {  // weights do not depend on the previous kernel
-        mbar_arrive_expect_tx(bar_base + 8 * s, C::STAGE);
-        tma_load_2d(base + s * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * s);
-      }
-      pdl_wait();
-      for (int s = 0; s < n_first; ++s) tma_load_2d(base + s * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * s);
-      for (int s = STAGES; s < KC; ++s) {
-        const int slot = s % STAGES;
-        mbar_wait(bar_base + 8 * (STAGES + slot), static_cast<uint32_t>((s / STAGES - 1) & 1));
-        mbar_arrive_expect_tx(bar_base + 8 * slot, C::STAGE);
-        tma_load_2d(base + slot * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * slot);
-        tma_load_2d(base + slot * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * slot);
+      int it = 0;  // stages issued, over all tiles: ring slot it % STAGES, filled for the (it / STAGES)-th time
+      for (int t = tile0; t < ntiles; t += tstep) {
+        const int m0 = tile_m0(t), n0 = tile_n0(t);
+        int s = 0;
+        if (it == 0) {  // the first tile: its first stages' weights before the wait for the previous kernel
+          const int n_first = KC < STAGES ? KC : STAGES;
+          for (; s < n_first; ++s) {  // weights do not depend on the previous kernel
+            mbar_arrive_expect_tx(bar_base + 8 * s, C::STAGE);
+            tma_load_2d(base + s * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * s);
+          }
+          pdl_wait();
+          for (int f = 0; f < n_first; ++f) tma_load_2d(base + f * C::STAGE, &tmA, (c0 + f) * 128, m0, bar_base + 8 * f);
+          it = n_first;
+        }
+        for (; s < KC; ++s, ++it) {
+          const int slot = it % STAGES;
+          if (it >= STAGES) mbar_wait(bar_base + 8 * (STAGES + slot), static_cast<uint32_t>((it / STAGES - 1) & 1));
+          mbar_arrive_expect_tx(bar_base + 8 * slot, C::STAGE);
+          tma_load_2d(base + slot * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * slot);
+          tma_load_2d(base + slot * C::STAGE, &tmA, (c0 + s) * 128, m0, bar_base + 8 * slot);
+        }
       }
     }
   } else {
     // ------------------------------- consumers ---------------------------------------------------
+    // 128 x 40 producer registers + consumers' share of the 64 K: 232 each of two, 152 each of three
     if constexpr (C::NC == 2) setmaxnreg_inc<232>();
+    if constexpr (C::NC == 3) setmaxnreg_inc<152>();
     const int c = wg - 1;
     const int lane = tid & 31, warp_in_wg = (tid >> 5) & 3;
     const int g8 = lane >> 2, t4 = lane & 3;
@@ -645,9 +684,10 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     // while this one converts.
     constexpr int SB = C::SB;
     uint4 raw[SB][2][4];
+    int gb = 0;  // the current tile's first stage in the count over all tiles (its stage s: ring slot (gb + s) % STAGES)
     auto load_raw = [&](int s, int i) {  // stage s's packed pieces of this thread's rows into raw[i]
-      const int slot = s % STAGES;
-      mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>((s / STAGES) & 1));
+      const int slot = (gb + s) % STAGES;
+      mbar_wait(bar_base + 8 * slot, static_cast<uint32_t>(((gb + s) / STAGES) & 1));
       const uint32_t sb = base + slot * C::STAGE + wrow;
 #pragma unroll
       for (int kk = 0; kk < 4; ++kk) {
@@ -667,7 +707,7 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
       wgmma_fence();  // the A registers were just written
 #pragma unroll
       for (int i = 0; i < NS; ++i) {
-        const uint64_t db = desc_sw128(base + ((s + i) % STAGES) * C::STAGE);
+        const uint64_t db = desc_sw128(base + ((gb + s + i) % STAGES) * C::STAGE);
 #pragma unroll
         for (int kk = 0; kk < 4; ++kk)  // +32 bytes per k32 step inside the swizzled 128-byte rows
           WgmmaS8RA<BT>::mma(acc, a[i][kk], db + 2 * kk, (s + i > 0 || kk > 0) ? 1 : 0);
@@ -679,48 +719,58 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
       wgmma_wait<0>();
       if (lane == 0) {
 #pragma unroll
-        for (int i = 0; i < NS; ++i) mbar_arrive(bar_base + 8 * (STAGES + (s + i) % STAGES));  // tiles read
+        for (int i = 0; i < NS; ++i) mbar_arrive(bar_base + 8 * (STAGES + (gb + s + i) % STAGES));  // tiles read
       }
     };
-    for (int i = 0; i < SB && i < KC; ++i) load_raw(i, i);
-    int s = 0;
-    for (; s + SB <= KC; s += SB) batch(std::integral_constant<int, SB>{}, s);
-    if constexpr (SB > 1) {
-      if (s < KC) batch(std::integral_constant<int, 1>{}, s);  // an odd chunk count: one stage left
-    }
-    fence_operand(acc);
-    // split-K: the last CTA of the tile holds the whole sums and runs the epilogue
-    if (split > 1 && !split_k_reduce<C::ACC, C::CTH>(acc, ws, ctr, split, rank, tid - 128, s_last)) return;
-    pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
-
-    // ---- epilogue: acc[4j + e] = (row n, token 8j + 2t + e), acc[4j + 2 + e] = (row n + 8, same).
-    // Through shared memory, so that the stores to `out` [M, N] are whole pieces of token rows:
-    // written directly, a warp's store held 2-byte outputs of four token rows (16 bytes each).
-    // Every consumer's wgmmas have retired once both warpgroups pass barrier 3, so the ring is
-    // free; warpgroup c stages its 64 rows x BT tokens at c * EPI_BYTES, each value epi_int of
-    // its sum as before (the same float32, rounded to the output type by the same conversion).
-    named_bar_sync(3, C::CTH);
-    const uint32_t stg = base + c * C::EPI_BYTES;
-    const int r = warp_in_wg * 16 + g8;  // this thread's rows r, r + 8 of the warpgroup's 64
-    const int n = n0 + c * 64 + r;
-    const bool nok0 = n < N, nok1 = n + 8 < N;
-    const bool has_bias = g.bias != nullptr;
-    const float s0 = nok0 ? g.w_scale[n] : 0.f, s1 = nok1 ? g.w_scale[n + 8] : 0.f;
-    const float b0 = (has_bias && nok0) ? g.bias[n] : 0.f, b1 = (has_bias && nok1) ? g.bias[n + 8] : 0.f;
-#pragma unroll
-    for (int j = 0; j < BT / 8; ++j) {
-#pragma unroll
-      for (int e = 0; e < 2; ++e) {
-        const int t = 8 * j + 2 * t4 + e;
-        const float d = (m0 + t < M) ? g.delta[m0 + t] : 0.f;  // tokens past M are never stored
-        const uint32_t at = stg + static_cast<uint32_t>(t * C::EPI_LD + r) * 4u;
-        sts32(at, epi_int(acc[4 * j + e] >> 4, d, s0, b0, has_bias));
-        sts32(at + 32u, epi_int(acc[4 * j + 2 + e] >> 4, d, s1, b1, has_bias));
+    for (int t = tile0; t < ntiles; t += tstep, gb += KC) {
+      const int m0 = tile_m0(t), n0 = tile_n0(t);
+      for (int i = 0; i < SB && i < KC; ++i) load_raw(i, i);
+      int s = 0;
+      for (; s + SB <= KC; s += SB) batch(std::integral_constant<int, SB>{}, s);
+      if constexpr (SB > 1) {
+        if (s < KC) batch(std::integral_constant<int, 1>{}, s);  // an odd chunk count: one stage left
       }
+      fence_operand(acc);
+      // split-K: the last CTA of the tile holds the whole sums and runs the epilogue (P: no split)
+      if (split > 1 && !split_k_reduce<C::ACC, C::CTH>(acc, ws, ctr, split, rank, tid - 128, s_last)) return;
+      if (t == tile0) pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
+
+      // ---- epilogue: acc[4j + e] = (row n, token 8j + 2t + e), acc[4j + 2 + e] = (row n + 8, same).
+      // Through shared memory, so that the stores to `out` [M, N] are whole pieces of token rows:
+      // written directly, a warp's store held 2-byte outputs of four token rows (16 bytes each).
+      // Warpgroup c stages its 64 rows x EPI_T tokens at c * EPI_BYTES, each value epi_int of its
+      // sum (the same float32, rounded to the output type by the same conversion), then stores them.
+      // In the ring (not P) every consumer's wgmmas must have retired first: both warpgroups pass
+      // barrier 3. In its own region (P) the warpgroup's last stores from there must be done.
+      if constexpr (!P) named_bar_sync(3, C::CTH);
+      const uint32_t stg = base + (P ? STAGES * C::STAGE : 0) + c * C::EPI_BYTES;
+      const int r = warp_in_wg * 16 + g8;  // this thread's rows r, r + 8 of the warpgroup's 64
+      const int n = n0 + c * 64 + r;
+      const bool nok0 = n < N, nok1 = n + 8 < N;
+      const bool has_bias = g.bias != nullptr;
+      const float s0 = nok0 ? g.w_scale[n] : 0.f, s1 = nok1 ? g.w_scale[n + 8] : 0.f;
+      const float b0 = (has_bias && nok0) ? g.bias[n] : 0.f, b1 = (has_bias && nok1) ? g.bias[n + 8] : 0.f;
+      static_for<BT / C::EPI_T>([&](auto piece) {  // tokens [EPI_T * piece, EPI_T * (piece + 1)) of the tile
+        constexpr int J0 = decltype(piece)::value * (C::EPI_T / 8);
+        if constexpr (P) named_bar_sync(4 + c, 128);  // the staging area's last reads are done
+#pragma unroll
+        for (int jj = 0; jj < C::EPI_T / 8; ++jj) {
+          const int j = J0 + jj;
+#pragma unroll
+          for (int e = 0; e < 2; ++e) {
+            const int tt = 8 * jj + 2 * t4 + e;  // the token's place in this piece
+            const int tok = m0 + 8 * j + 2 * t4 + e;
+            const float d = (tok < M) ? g.delta[tok] : 0.f;  // tokens past M are never stored
+            const uint32_t at = stg + static_cast<uint32_t>(tt * C::EPI_LD + r) * 4u;
+            sts32(at, epi_int(acc[4 * j + e] >> 4, d, s0, b0, has_bias));
+            sts32(at + 32u, epi_int(acc[4 * j + 2 + e] >> 4, d, s1, b1, has_bias));
+          }
+        }
+        named_bar_sync(4 + c, 128);  // this warpgroup's piece is staged
+        // 16 threads a token row: a warp stores two token rows of 64 outputs (128 bytes each in bf16)
+        store_staged<16, C::EPI_T, C::EPI_LD>(g, stg, tid & 127, m0 + 8 * J0, n0 + c * 64);
+      });
     }
-    named_bar_sync(4 + c, 128);  // this warpgroup's tile is staged
-    // 16 threads a token row: a warp stores two token rows of 64 outputs (128 bytes each in bf16)
-    store_staged<16, BT, C::EPI_LD>(g, stg, tid & 127, m0, n0 + c * 64);
   }
 #else
   (void)g;
@@ -733,10 +783,19 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
 #endif
 }
 
-template <int WGN, int BT>
+// The SMs of the current device (the persistent grid's size), looked up once per device.
+int current_sms() {
+  static int sms[64] = {};
+  int dev = 0;
+  if (cudaGetDevice(&dev) != cudaSuccess || dev < 0 || dev >= 64) return 0;
+  if (sms[dev] == 0 && cudaDeviceGetAttribute(&sms[dev], cudaDevAttrMultiProcessorCount, dev) != cudaSuccess) sms[dev] = 0;
+  return sms[dev];
+}
+
+template <int WGN, int BT, bool P>
 cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
-  using C = RaTr<WGN, BT>;
-  auto kern = wgmma_ra_kernel<WGN, BT>;
+  using C = RaTr<WGN, BT, P>;
+  auto kern = wgmma_ra_kernel<WGN, BT, P>;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
   if (e != cudaSuccess) return e;
   CUtensorMap tmA, tmW;
@@ -744,9 +803,25 @@ cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStr
   if (!make_map(&tmW, g.w, static_cast<uint64_t>(g.K) / 2, static_cast<uint64_t>(g.N), 64, C::BNT, false))
     return cudaErrorInvalidValue;
   cudaLaunchAttribute attr[1];
-  const cudaLaunchConfig_t cfg = launch_config(dim3((g.M + BT - 1) / BT, (g.N + C::BNT - 1) / C::BNT, split),
-                                               dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
+  const int mt = (g.M + BT - 1) / BT, nt = (g.N + C::BNT - 1) / C::BNT;
+  dim3 grid(mt, nt, split);
+  if constexpr (P) {  // one CTA per SM at most (one fits an SM), each walking its tiles
+    const int sms = current_sms();
+    if (split != 1 || sms <= 0) return cudaErrorInvalidValue;
+    grid = dim3(static_cast<unsigned>(mt * nt < sms ? mt * nt : sms), 1, 1);
+  }
+  const cudaLaunchConfig_t cfg = launch_config(grid, dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
   return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW, split, ws, ctr);
+}
+
+// The persistent register-A instances (kind 11): two consumer warpgroups, 64 / 128 / 256 tokens a tile.
+template <typename F>
+bool visit_ra_persistent_tile(WgmmaCfg c, F&& f) {
+  if (c.wgm != 1 || c.cm != 1 || c.wgn != 2 || c.split != 1) return false;
+  if (c.bn == 64) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 64>{}), true;
+  if (c.bn == 128) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 128>{}), true;
+  if (c.bn == 256) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 256>{}), true;
+  return false;
 }
 
 // The register-A instances: (wgn, bn) = consumer warpgroups along the weight rows, tokens per CTA.
@@ -765,6 +840,10 @@ bool visit_ra_tile(WgmmaCfg c, F&& f) {
   if (c.wgn == 2 && c.bn == 64) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 64>{}), true;
   if (c.wgn == 2 && c.bn == 128) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 128>{}), true;
   if (c.wgn == 2 && c.bn == 256) return f(std::integral_constant<int, 2>{}, std::integral_constant<int, 256>{}), true;
+  // three consumers (192 weight rows a CTA): one more instruction stream to cover the other two's
+  // A-fragment conversions, each of which drains that warpgroup's wgmmas (docs/kernels.md)
+  if (c.wgn == 3 && c.bn == 64) return f(std::integral_constant<int, 3>{}, std::integral_constant<int, 64>{}), true;
+  if (c.wgn == 3 && c.bn == 128) return f(std::integral_constant<int, 3>{}, std::integral_constant<int, 128>{}), true;
   return false;
 }
 
@@ -772,6 +851,7 @@ bool visit_ra_tile(WgmmaCfg c, F&& f) {
 
 bool wgmma_has_instance(WgmmaCfg c) {
   if (c.split < 1) return false;
+  if (c.persist) return c.ra && visit_ra_persistent_tile(c, [](auto, auto) {});
   return c.ra ? visit_ra_tile(c, [](auto, auto) {}) : visit_tile(c, [](auto) {});
 }
 
@@ -799,11 +879,18 @@ cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, in
   if (g.K % 32 != 0 || g.K <= 0) return cudaErrorInvalidValue;
   if (cfg.split < 1 || cfg.split > (g.K + 127) / 128) return cudaErrorInvalidValue;
   if (cfg.split > 1 && (ws == nullptr || ctr == nullptr)) return cudaErrorInvalidValue;
+  if (cfg.persist && !cfg.ra) return cudaErrorInvalidValue;  // only the register-A kernel has a persistent form
   if (cfg.ra) {  // register-A: INT4 weights only, no cluster, no unpacker warps
     if (wbits != 4 || cfg.unpackers) return cudaErrorInvalidValue;
     cudaError_t r = cudaErrorInvalidValue;
+    if (cfg.persist) {
+      visit_ra_persistent_tile(cfg, [&](auto wgn, auto bt) {
+        r = launch_ra_t<decltype(wgn)::value, decltype(bt)::value, true>(g, cfg.split, ws, ctr, stream, pdl);
+      });
+      return r;
+    }
     visit_ra_tile(cfg, [&](auto wgn, auto bt) {
-      r = launch_ra_t<decltype(wgn)::value, decltype(bt)::value>(g, cfg.split, ws, ctr, stream, pdl);
+      r = launch_ra_t<decltype(wgn)::value, decltype(bt)::value, false>(g, cfg.split, ws, ctr, stream, pdl);
     });
     return r;
   }

@@ -12,7 +12,7 @@ from fq.quant import pack_int4  # noqa: E402
 kernels.load()
 # --kinds 1,3,5: run only these linear_cfg kinds (the prologue and W4A16 always run), so a kind
 # that faults can be told apart from the rest, each in its own process.
-kinds = {1, 2, 3, 4, 5, 7, 8, 9, 10}
+kinds = {1, 2, 3, 4, 5, 7, 8, 9, 10, 11}
 if "--kinds" in sys.argv:
     kinds = {int(k) for k in sys.argv[sys.argv.index("--kinds") + 1].split(",") if k}
 
@@ -57,6 +57,13 @@ for bits in (4, 8):
             cfg(10, big[0], big[1], wq, s, b, bits, 1, 2, 256, torch.bfloat16)
             cfg(10, big[0], big[1], wq, s, None, bits, 1, 1, 64, torch.float32)
             cfg(10, codes, delta, wq, s, b, bits, 1, 2, 64, torch.bfloat16, 5)  # split-K
+            cfg(10, big[0], big[1], wq, s, b, bits, 1, 3, 128, torch.bfloat16)  # three consumers
+            cfg(10, codes, delta, wq, s, b, bits, 1, 3, 64, torch.bfloat16, 3)
+            cfg(11, big[0], big[1], wq, s, None, bits, 1, 2, 256, torch.float32)  # persistent, one tile a CTA
+            # and with more tiles than SMs (300 tokens x 4100 rows: 165 tiles of 64 x 128)
+            w2 = pack_int4(torch.randint(-7, 8, (4100, K), dtype=torch.int8)).to(dev)
+            s2, b2 = torch.rand(4100, device=dev) + 0.1, torch.randn(4100, device=dev)
+            cfg(11, big[0], big[1], w2, s2, b2, bits, 1, 2, 64, torch.bfloat16)
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)

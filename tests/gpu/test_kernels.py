@@ -309,7 +309,7 @@ def test_wgmma_split_k_paths(rng, bits, kind, wgm, wgn, bn, split):
         _check_linear(_cfg(a, delta, wq, s, b, bits, kind, wgm, wgn, bn, split), a, delta, w, s, b, torch.float32)
 
 
-@pytest.mark.parametrize("wgn,bt", [(w, t) for t in (16, 32, 48, 64, 128, 256) for w in (1, 2)])
+@pytest.mark.parametrize("wgn,bt", [(w, t) for t in (16, 32, 48, 64, 128, 256) for w in (1, 2)] + [(3, 64), (3, 128)])
 def test_wgmma_register_a_paths(rng, wgn, bt):
     """Kind 10 (INT4 weights as wgmma's register operand, tokens on its N side): the reference's
     bits on the tile's own shape, with M, N and K off the tile (TMA zero-fills past each edge),
@@ -331,7 +331,7 @@ def test_wgmma_register_a_paths(rng, wgn, bt):
             _check_linear(y, a, delta, w, s, None, dt)
 
 
-@pytest.mark.parametrize("wgn,bt", [(1, 16), (2, 48), (1, 64), (2, 64), (1, 128), (2, 128)])
+@pytest.mark.parametrize("wgn,bt", [(1, 16), (2, 48), (1, 64), (2, 64), (1, 128), (2, 128), (3, 128)])
 @pytest.mark.parametrize("split", [2, 3, 8])
 def test_wgmma_register_a_split_k_paths(rng, wgn, bt, split):
     """Kind 10 with K split across CTAs: ragged chunk counts, several tiles, the tickets reset."""
@@ -347,6 +347,42 @@ def test_wgmma_register_a_split_k_paths(rng, wgn, bt, split):
     a, delta, w, wq, s, b = _gemm_inputs(rng, 50, 2048, 1024, 4)
     for _ in range(2):
         _check_linear(_cfg(a, delta, wq, s, b, 4, 10, 1, wgn, bt, split), a, delta, w, s, b, torch.float32)
+
+
+@pytest.mark.parametrize("bt", [64, 128, 256])
+def test_wgmma_register_a_persistent_paths(rng, bt):
+    """Kind 11 (kind 10's persistent form, one CTA per SM walking the tiles): the reference's bits
+    where every CTA has one tile, where some have two (136 tiles of 128 tokens for 132 SMs) and
+    where each has several, the ring's slots and phases running on across tiles (K of 9 chunks
+    against a ring of 4-8 stages, and of 32), M, N and K off the tile; back to back on one output
+    buffer size, and in other output dtypes."""
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    if 11 in SKIP_KINDS:
+        pytest.skip("kind 11 faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    for m, k, n in [(bt, 1024, 128), (65, 96, 30), (1, 128, 64), (1024, 2048, 2048 + 8), (600, 1056, 4104),
+                    (bt * 3 - 7, 4096, 1500), (167, 2048, 12288)]:
+        a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
+        for _ in range(2):
+            _check_linear(_cfg(a, delta, wq, s, b, 4, 11, 1, 2, bt), a, delta, w, s, b, torch.float32)
+    for n in (136, 30):
+        a, delta, w, wq, s, b = _gemm_inputs(rng, 700, 512, n * 40, 4, with_bias=False)
+        for dt in (torch.bfloat16, torch.float16):
+            y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None, 4, 11, 1, 2, bt, dt, 0)
+            _check_linear(y, a, delta, w, s, None, dt)
+
+
+def test_wgmma_register_a_persistent_refuses_a_split_and_other_tiles(rng):
+    if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
+        pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 300, 1024, 4096, 4)
+    with pytest.raises(RuntimeError, match="kind 11 .* takes no split"):
+        _cfg(a, delta, wq, s, b, 4, 11, 1, 2, 128, 2)
+    with pytest.raises(RuntimeError, match=r"no wgmma instance \(wgm, wgn, bn\) = \(1, 1, 128\) for kind 11"):
+        _cfg(a, delta, wq, s, b, 4, 11, 1, 1, 128)
+    a, delta, w, wq, s, b = _gemm_inputs(rng, 300, 1024, 4096, 8)
+    with pytest.raises(RuntimeError, match="INT4 weights only"):
+        _cfg(a, delta, wq, s, b, 8, 11, 1, 2, 128)
 
 
 def test_wgmma_register_a_refuses_int8_and_unknown_tiles(rng):
@@ -512,7 +548,7 @@ def test_require_names_the_op():
 @pytest.mark.skipif(shutil.which("compute-sanitizer") is None, reason="compute-sanitizer not on PATH")
 def test_compute_sanitizer_memcheck():
     env = dict(os.environ, PYTHONPATH=str(HERE.parents[1]))
-    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8, 9, 10) if k not in SKIP_KINDS)
+    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8, 9, 10, 11) if k not in SKIP_KINDS)
     proc = subprocess.run(["compute-sanitizer", "--tool", "memcheck", "--error-exitcode", "3", sys.executable,
                            str(HERE / "sanitize_kernels.py"), "--kinds", kinds], capture_output=True, text=True,
                           env=env, timeout=900)

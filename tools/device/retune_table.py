@@ -55,7 +55,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     device = json.loads(args.table.read_text())["device"]
     records, sms = newest_records(args.sweeps, device)
-    wgmma = any(r["kind"] in (3, 4, 7, 10) for r in records)  # the sweeps time wgmma kinds on sm_90 only
+    wgmma = any(r["kind"] in (3, 4, 7, 10, 11) for r in records)  # the sweeps time wgmma kinds on sm_90 only
 
     import torch
 
