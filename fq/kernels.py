@@ -178,8 +178,8 @@ def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
         if ints[4] == 11 and ints[8] > 1:
             raise KernelTuningError(f"{where}: kind 11 (the persistent register-A wgmma) takes no split, "
                                     f"got split {ints[8]}")
-        if ints[8] and (ints[0] == 16 or ints[4] not in (3, 4, 7, 10)):
-            raise KernelTuningError(f"{where}: 'split' is the wgmma kinds' (3, 4, 7, 10); the small-M kernel's "
+        if ints[8] and (ints[0] == 16 or ints[4] not in (3, 4, 7, 10, 11)):
+            raise KernelTuningError(f"{where}: 'split' is the wgmma kinds' (3, 4, 7, 10, 11); the small-M kernel's "
                                     f"split is p[2] (got split {ints[8]} with kind {ints[4]})")
         rows.append(tuple(ints))
     return doc["device"], rows

@@ -26,11 +26,12 @@ def test_read_tuning_returns_rows_in_the_extension_order(tmp_path):
     f.write_text(json.dumps({"device": DEV, "configs": [
         {"bits": 4, "M": 41, "K": 1536, "N": 6144, "kind": 3, "p": [1, 2, 64], "split": 3},
         {"bits": 8, "M": 50, "K": 2048, "N": 1024, "kind": 1, "p": [8, 4, 2]},
-        {"bits": 16, "M": 1, "K": 1024, "N": 113664, "kind": 9, "p": [1, 4, 1]}]}))
+        {"bits": 16, "M": 1, "K": 1024, "N": 113664, "kind": 9, "p": [1, 4, 1]},
+        {"bits": 4, "M": 712, "K": 2048, "N": 2048, "kind": 11, "p": [1, 2, 64], "split": 1}]}))
     dev, rows = kernels.read_tuning(f)
     assert dev == DEV
     assert rows == [(4, 41, 1536, 6144, 3, 1, 2, 64, 3), (8, 50, 2048, 1024, 1, 8, 4, 2, 0),
-                    (16, 1, 1024, 113664, 9, 1, 4, 1, 0)]
+                    (16, 1, 1024, 113664, 9, 1, 4, 1, 0), (4, 712, 2048, 2048, 11, 1, 2, 64, 1)]
 
 
 @pytest.mark.parametrize("doc, says", [
