@@ -132,6 +132,36 @@ def _load_library() -> Path:
 _TUNING_FIELDS = ("bits", "M", "K", "N", "kind", "p")
 
 
+# The units a GPU session's smoke run tries one process each (kernels/tools/device_session.sh)
+# and leaves out of the tests and sweeps when they fault: the linear_cfg kinds, and "10w3", kind 10
+# with three consumer warpgroups (newer than kind 10's other tiles, which a fault of its own must
+# not take out with it).
+KIND_UNITS = tuple(str(k) for k in range(1, 12)) + ("10w3",)
+
+
+def parse_kind_units(text: str, where: str = "kinds") -> frozenset[str]:
+    """The kernel units of a comma-separated list such as ``"8,10w3"`` (:data:`KIND_UNITS`);
+    ValueError naming ``where`` and the token on anything else."""
+    units = frozenset(t.strip() for t in text.split(",") if t.strip())
+    bad = sorted(units - set(KIND_UNITS))
+    if bad:
+        raise ValueError(f"{where}: unknown kernel kind {bad[0]!r} (known: {', '.join(KIND_UNITS)})")
+    return units
+
+
+def kind_unit(kind: int, wgn: int = 0) -> str:
+    """The unit a linear_cfg configuration belongs to: its kind, or "10w3" for kind 10's
+    three-consumer tiles (``wgn``, its p1)."""
+    return "10w3" if kind == 10 and wgn == 3 else str(kind)
+
+
+def left_out(skip, kind: int, wgn: int = 0) -> bool:
+    """Whether a configuration of ``kind`` (kind 10: with ``wgn`` consumer warpgroups) is among the
+    units in ``skip`` (strings or ints): a skipped kind takes all its tiles, "10w3" only those."""
+    names = {str(u) for u in skip}
+    return str(kind) in names or kind_unit(kind, wgn) in names
+
+
 def tuning_files() -> list[Path]:
     """The dispatch-table files :func:`load` installs: ``FQ_KERNEL_TUNING`` (paths separated by
     ``os.pathsep``; ``off`` for none) or every ``fq/kernel_tuning/*.json``."""

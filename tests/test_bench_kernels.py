@@ -124,3 +124,21 @@ def test_ra_cfgs_take_the_token_tiles_the_batch_needs_and_split_where_the_machin
     # tiles is 96 tile columns, 4-16 token tiles; at 256 tokens N = 4096 fills at most one wave
     assert [c for c in ra_cfgs(1024, 2048, 12288, 132) if c[0] == 11] == [(11, 1, 2, 64), (11, 1, 2, 128), (11, 1, 2, 256)]
     assert [c for c in ra_cfgs(712, 2048, 2048, 132) if c[0] == 11] == [(11, 1, 2, 64)]  # 192, 96, 48 tiles
+
+
+def test_a_skipped_unit_takes_its_configurations_out_of_the_sweep():
+    """The smoke run's units (fq.kernels.KIND_UNITS): a kind takes all its tiles, "10w3" only kind
+    10's three-consumer ones; ints and strings name the same kinds; an unknown unit is refused."""
+    from fq import kernels
+    cfgs = kb.ra_cfgs(712, 2048, 2048, 132) + kb.wgmma_split_cfgs(41, 6144, 1536, 132) + [(1, 8, 2, 4), (9, 6, 2, 1)]
+    assert {(c[0], c[2]) for c in cfgs if c[0] == 10} >= {(10, 1), (10, 2), (10, 3)} and any(c[0] == 11 for c in cfgs)
+    assert kb.without_units(cfgs, ()) == cfgs
+    kept = kb.without_units(cfgs, kernels.parse_kind_units("10w3"))
+    assert kept == [c for c in cfgs if not (c[0] == 10 and c[2] == 3)] and len(kept) < len(cfgs)
+    assert kb.without_units(cfgs, {"10"}) == [c for c in cfgs if c[0] != 10]  # with its three-consumer tiles
+    assert kb.without_units(cfgs, {11, 9}) == kb.without_units(cfgs, kernels.parse_kind_units(" 11,9 "))
+    assert not [c for c in kb.without_units(cfgs, {11, 9}) if c[0] in (9, 11)]
+    assert kernels.kind_unit(10, 3) == "10w3" and kernels.kind_unit(10, 2) == "10" and kernels.kind_unit(3, 3) == "3"
+    for bad in ("12", "10w2", "x"):
+        with pytest.raises(ValueError, match=rf"--skip-kinds: unknown kernel kind '{bad}'"):
+            kernels.parse_kind_units(f"8,{bad}", "--skip-kinds")

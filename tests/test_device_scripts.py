@@ -100,13 +100,15 @@ def test_the_smoke_run_leaves_a_faulting_kind_out(tmp_path, mode):
     bindir.mkdir()
     (bindir / "python3").write_text(SESSION_STAND_IN)
     (bindir / "python3").chmod(0o755)
-    e = dict(os.environ, PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", OUT=str(out), FAULT="9")
+    e = dict(os.environ, PATH=f"{bindir}{os.pathsep}{os.environ['PATH']}", OUT=str(out), FAULT="9,10w3")
     r = subprocess.run(["bash", str(script), mode], cwd=tree, env=e, capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "smoke kind 9: FAILED" in r.stdout and "smoke kind 8: ok" in r.stdout
-    assert (out / "skip_kinds").read_text().strip() == "9"
+    # kind 10's three-consumer tiles fail alone: the rest of kind 10 stays in
+    assert "smoke kind 10w3: FAILED" in r.stdout and "smoke kind 10: ok" in r.stdout
+    assert (out / "skip_kinds").read_text().strip() == "9,10w3"
     ran = out / "pytest-ran"
-    assert (ran.read_text().strip() == "skip=9") if mode == "test" else not ran.exists()
+    assert (ran.read_text().strip() == "skip=9,10w3") if mode == "test" else not ran.exists()
 
 
 # tools/device/lease.sh's time split, with stand-ins for the sweep and the policy scripts that

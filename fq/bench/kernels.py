@@ -281,9 +281,17 @@ def ra_cfgs(M: int, K: int, N: int, sms: int) -> list[tuple]:
     return out
 
 
+def without_units(cfgs, skip) -> list[tuple]:
+    """The sweep configurations ``(kind, p0, p1, p2[, split])`` not in the units ``skip``
+    (:func:`fq.kernels.left_out`; kind 10's p1 is its consumer warpgroups)."""
+    from fq.kernels import left_out
+    return [c for c in cfgs if not left_out(skip, c[0], c[2] if c[0] == 10 else 0)]
+
+
 def run_sweep(shapes, ms, log=print, skip_kinds=(), with_prologue=False):
     """GEMM-only timings of explicit kernel configurations (to tune the dispatch heuristics);
-    ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run).
+    ``skip_kinds``: kinds left out (e.g. ones that faulted in this session's smoke run; units of
+    :data:`fq.kernels.KIND_UNITS`, "10w3" for kind 10's three-consumer tiles alone).
     ``with_prologue``: time each configuration with the runtime prologue in front (prologue, then
     the GEMM on its codes: the pair a policy runs, as the main table's linear columns), so the
     GEMM's start behind a kernel other than itself is in the time; records get ``"prologue": true``.
@@ -338,7 +346,7 @@ def run_sweep(shapes, ms, log=print, skip_kinds=(), with_prologue=False):
                 cfgs += wgmma_split_cfgs(M, K, N, sms)
             if cc == (9, 0):  # INT4 weights as wgmma's register operand
                 cfgs += ra_cfgs(M, K, N, sms)
-            cfgs = [c for c in cfgs if c[0] not in skip_kinds]
+            cfgs = without_units(cfgs, skip_kinds)
             for bits, Ws in ((4, W4), (8, W8)):
                 C, D = codes[bits]
                 ref = integer_linear(C, D, w4_first if bits == 4 else W8[0], s, b).to(torch.bfloat16)
@@ -706,7 +714,7 @@ def main(argv=None) -> int:
                     "its prologue in front (prologue + GEMM, as the linear columns), not back to back alone")
     ap.add_argument("--pdl-ab", action="store_true", help="also time W4A4/W8A8 with programmatic dependent launch off")
     ap.add_argument("--no-w4a16", action="store_true")
-    ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out")
+    ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out (10w3: kind 10's three-consumer tiles)")
     ap.add_argument("--no-rows", action="store_true", help="skip the main table (with --sweep: tune only)")
     ap.add_argument("--policy-shapes", default="", help="comma-separated policy-bench JSON files: also time their "
                     "fq arms' recorded GEMM launches (exact M, K, N) and total them per call")
@@ -737,7 +745,7 @@ def main(argv=None) -> int:
     rate = int8_rate()
     print(f"copy bandwidth {bw:.3f} TB/s (read+write); int8 torch._int_mm 8192^3 {rate:.0f} TOPS", flush=True)
     rows = [] if args.no_rows else run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
-    skip = {int(k) for k in args.skip_kinds.split(",") if k.strip()}
+    skip = kernels.parse_kind_units(args.skip_kinds, "--skip-kinds")
     sweep = []
     parts = [(name, lambda kn=kn, name=name: run_sweep({name: kn}, ms, skip_kinds=skip,
                                                      with_prologue=args.sweep_prologue))

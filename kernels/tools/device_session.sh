@@ -28,7 +28,7 @@ if [[ "$mode" == test || "$mode" == all || "$mode" == smoke ]]; then
   timeout 90 "$PYTHON" tests/gpu/sanitize_kernels.py --kinds 1,2,3,5 2>&1 | tee "$OUT/smoke.log"
   grep -q "sanitize_kernels: ok" "$OUT/smoke.log" || { echo "SMOKE FAILED: stopping"; exit 1; }
   skip=""
-  for k in 8 4 7 9 10 11; do
+  for k in 8 4 7 9 10 10w3 11; do  # 10w3: kind 10's three-consumer tiles, apart from its others
     timeout 60 "$PYTHON" tests/gpu/sanitize_kernels.py --kinds "$k" > "$OUT/smoke-kind$k.log" 2>&1
     if grep -q "sanitize_kernels: ok" "$OUT/smoke-kind$k.log"; then echo "smoke kind $k: ok"
     else

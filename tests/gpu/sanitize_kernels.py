@@ -11,14 +11,15 @@ from fq.quant import pack_int4  # noqa: E402
 
 kernels.load()
 # --kinds 1,3,5: run only these linear_cfg kinds (the prologue and W4A16 always run), so a kind
-# that faults can be told apart from the rest, each in its own process.
-kinds = {1, 2, 3, 4, 5, 7, 8, 9, 10, 11}
+# that faults can be told apart from the rest, each in its own process; "10w3" is kind 10's
+# three-consumer tiles, which "10" leaves out (fq.kernels.KIND_UNITS).
+units = set(kernels.KIND_UNITS) - {"6"}
 if "--kinds" in sys.argv:
-    kinds = {int(k) for k in sys.argv[sys.argv.index("--kinds") + 1].split(",") if k}
+    units = set(kernels.parse_kind_units(sys.argv[sys.argv.index("--kinds") + 1], "--kinds"))
 
 
-def cfg(kind, *args):
-    if kind in kinds:
+def cfg(kind, *args):  # args: codes, delta, w, scale, bias, bits, p0, p1, p2, dtype[, p3]
+    if kernels.kind_unit(kind, args[7]) in units:
         torch.ops.fq.linear_cfg(*args[:5], args[5], kind, *args[6:])
         torch.cuda.synchronize()
 
@@ -58,15 +59,17 @@ for bits in (4, 8):
             cfg(10, big[0], big[1], wq, s, None, bits, 1, 1, 64, torch.float32)
             cfg(10, codes, delta, wq, s, b, bits, 1, 2, 64, torch.bfloat16, 5)  # split-K
             cfg(10, big[0], big[1], wq, s, b, bits, 1, 3, 128, torch.bfloat16)  # three consumers
+            cfg(10, codes, delta, wq, s, None, bits, 1, 3, 64, torch.float32)
             cfg(10, codes, delta, wq, s, b, bits, 1, 3, 64, torch.bfloat16, 3)
             cfg(11, big[0], big[1], wq, s, None, bits, 1, 2, 256, torch.float32)  # persistent, one tile a CTA
             # and with more tiles than SMs (300 tokens x 4100 rows: 165 tiles of 64 x 128)
             w2 = pack_int4(torch.randint(-7, 8, (4100, K), dtype=torch.int8)).to(dev)
             s2, b2 = torch.rand(4100, device=dev) + 0.1, torch.randn(4100, device=dev)
             cfg(11, big[0], big[1], w2, s2, b2, bits, 1, 2, 64, torch.bfloat16)
+            cfg(11, big[0], big[1], w2, s2, None, bits, 1, 2, 128, torch.float16)  # 99 tiles of 128 x 128
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)
 torch.ops.fq.w4a16_cfg(x[:3], w4, torch.rand(N, device=dev), None, 1, 2, 4, 1)  # lean, 64-row CTAs
 torch.cuda.synchronize()
-print(f"sanitize_kernels: ok (kinds {sorted(kinds)})")
+print(f"sanitize_kernels: ok (kinds {sorted(units, key=lambda u: (len(u), u))})")

@@ -210,12 +210,14 @@ def test_linear_out_dtypes_and_no_bias(rng, bits, out_dtype):
 
 # Kinds found to fault in this session's smoke run (kernels/tools/device_session.sh sets it), so
 # one faulting kernel does not poison the CUDA context for every test after it.
-SKIP_KINDS = {int(k) for k in os.environ.get("FQ_GPU_SKIP_KINDS", "").split(",") if k.strip()}
+# Units of fq.kernels.KIND_UNITS: linear_cfg kinds as strings, and "10w3" for kind 10's
+# three-consumer tiles alone.
+SKIP_KINDS = kernels.parse_kind_units(os.environ.get("FQ_GPU_SKIP_KINDS", ""), "FQ_GPU_SKIP_KINDS")
 
 
 def _cfg(a, delta, wq, s, b, bits, kind, p0=0, p1=0, p2=0, p3=0):
-    if kind in SKIP_KINDS:
-        pytest.skip(f"kind {kind} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    if kernels.left_out(SKIP_KINDS, kind, p1):
+        pytest.skip(f"{kernels.kind_unit(kind, p1)} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     return torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None if b is None else b.to(DEV),
                                    bits, kind, p0, p1, p2, torch.float32, p3)
 
@@ -280,7 +282,7 @@ def test_wgmma_paths(rng, bits, wgm, wgn, bn):
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
         y = _cfg(a, delta, wq, s, b, bits, 3, wgm, wgn, bn)
         _check_linear(y, a, delta, w, s, b, torch.float32)
-        if bits == 4 and 7 not in SKIP_KINDS:  # kind 7: INT4 unpacked by the producer warpgroup's warps
+        if bits == 4 and "7" not in SKIP_KINDS:  # kind 7: INT4 unpacked by the producer warpgroup's warps
             _check_linear(_cfg(a, delta, wq, s, b, bits, 7, wgm, wgn, bn), a, delta, w, s, b, torch.float32)
     # 16-bit outputs (the staged epilogue's 4-output stores, and N % 4 != 0 its 1-output ones), no bias
     for n in (136, 30):
@@ -317,8 +319,8 @@ def test_wgmma_register_a_paths(rng, wgn, bt):
     token and far more tokens than one tile."""
     if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
         pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
-    if 10 in SKIP_KINDS:
-        pytest.skip("kind 10 faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    if kernels.left_out(SKIP_KINDS, 10, wgn):
+        pytest.skip(f"{kernels.kind_unit(10, wgn)} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     for m, k, n in [(bt, 1024, 64 * wgn), (300, 1056, 520), (1024, 2048, 128 * wgn + 8), (65, 96, 30),
                     (130, 4096, 192 * wgn), (1, 128, 64), (41, 1536, 1536), (167, 2048, 2048), (7, 32 * 3, 8)]:
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
@@ -337,8 +339,8 @@ def test_wgmma_register_a_split_k_paths(rng, wgn, bt, split):
     """Kind 10 with K split across CTAs: ragged chunk counts, several tiles, the tickets reset."""
     if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
         pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
-    if 10 in SKIP_KINDS:
-        pytest.skip("kind 10 faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    if kernels.left_out(SKIP_KINDS, 10, wgn):
+        pytest.skip(f"{kernels.kind_unit(10, wgn)} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     for m, k, n in [(41, 1024, 1000), (50, 4096, 1024), (64, 1056, 200), (130, 2080, 520), (3, 32 * 128 + 96, 72)]:
         if split > (k + 127) // 128:
             continue
@@ -358,15 +360,18 @@ def test_wgmma_register_a_persistent_paths(rng, bt):
     buffer size, and in other output dtypes."""
     if torch.cuda.get_device_capability() != (9, 0) or "wgmma=1" not in kernels.build_info():
         pytest.skip("wgmma needs an sm_90 device and an sm_90 build")
-    if 11 in SKIP_KINDS:
+    if "11" in SKIP_KINDS:
         pytest.skip("kind 11 faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     for m, k, n in [(bt, 1024, 128), (65, 96, 30), (1, 128, 64), (1024, 2048, 2048 + 8), (600, 1056, 4104),
-                    (bt * 3 - 7, 4096, 1500), (167, 2048, 12288)]:
+                    (bt * 3 - 7, 4096, 1500), (167, 2048, 12288),
+                    # more tiles than 132 SMs at every bt (165 at 256 tokens): several a CTA at K of
+                    # 9 chunks, and at one chunk (each tile moves the ring by one slot)
+                    (1100, 1056, 4104), (1100, 96, 4104)]:
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, 4)
         for _ in range(2):
             _check_linear(_cfg(a, delta, wq, s, b, 4, 11, 1, 2, bt), a, delta, w, s, b, torch.float32)
-    for n in (136, 30):
-        a, delta, w, wq, s, b = _gemm_inputs(rng, 700, 512, n * 40, 4, with_bias=False)
+    for n in (136 * 40, 30 * 40 + 2):  # 4-output stores; N % 4 != 0: 1-output ones (215 / 50 tiles at 256)
+        a, delta, w, wq, s, b = _gemm_inputs(rng, 1100, 512, n, 4, with_bias=False)
         for dt in (torch.bfloat16, torch.float16):
             y = torch.ops.fq.linear_cfg(a.to(DEV), delta.to(DEV), wq.to(DEV), s.to(DEV), None, 4, 11, 1, 2, bt, dt, 0)
             _check_linear(y, a, delta, w, s, None, dt)
@@ -548,7 +553,7 @@ def test_require_names_the_op():
 @pytest.mark.skipif(shutil.which("compute-sanitizer") is None, reason="compute-sanitizer not on PATH")
 def test_compute_sanitizer_memcheck():
     env = dict(os.environ, PYTHONPATH=str(HERE.parents[1]))
-    kinds = ",".join(str(k) for k in (1, 2, 3, 4, 5, 7, 8, 9, 10, 11) if k not in SKIP_KINDS)
+    kinds = ",".join(u for u in kernels.KIND_UNITS if u != "6" and u not in SKIP_KINDS)
     proc = subprocess.run(["compute-sanitizer", "--tool", "memcheck", "--error-exitcode", "3", sys.executable,
                            str(HERE / "sanitize_kernels.py"), "--kinds", kinds], capture_output=True, text=True,
                           env=env, timeout=900)
@@ -682,8 +687,8 @@ def test_sweep_refuses_a_configuration_with_wrong_outputs(monkeypatch):
             y[0, 0] = -y[0, 0] if y[0, 0] != 0 else 1.0
         return y
 
-    if {1, 9} & SKIP_KINDS:
-        pytest.skip(f"kinds {sorted({1, 9} & SKIP_KINDS)} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
+    if {"1", "9"} & SKIP_KINDS:
+        pytest.skip(f"kinds {sorted({'1', '9'} & SKIP_KINDS)} faulted in this session's smoke run (FQ_GPU_SKIP_KINDS)")
     monkeypatch.setattr(kb, "_linear_cfg", wrong_kind9)
     # the other kinds the smoke run saw fault stay out, as in the lease's sweep
     recs = kb.run_sweep({"t": (512, 256)}, [16], log=lambda *_: None, skip_kinds=SKIP_KINDS)
@@ -709,7 +714,7 @@ def test_sweep_with_prologue_times_the_pair_and_checks_each_output(monkeypatch):
     monkeypatch.setattr(kb, "sweep_point", spy)
     for with_prologue, prologues in ((True, 1), (False, 0)):
         seen.clear()
-        recs = kb.run_sweep({"t": (512, 256)}, [96], log=lambda *_: None, skip_kinds=SKIP_KINDS | {4, 7},
+        recs = kb.run_sweep({"t": (512, 256)}, [96], log=lambda *_: None, skip_kinds=SKIP_KINDS | {"4", "7"},
                             with_prologue=with_prologue)
         assert all(r.get("prologue", False) is with_prologue for r in recs)
         assert not [r for r in recs if str(r.get("err", "")).startswith("wrong output")], recs
