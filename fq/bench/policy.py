@@ -702,7 +702,7 @@ def run_arm_processes(policy: str, arms: list[str], child_args: list[str], out_d
     caches); a process per arm leaves each arm only its own. The GPU, its clocks and the
     Inductor cache folder on disk stay shared. An arm whose process ends without a record is
     kept with an ``error`` naming its exit status; the merged record is rewritten after every
-    arm. ``child_args`` must not name ``--arms`` or ``--out``."""
+    arm. ``child_args`` must not name ``--arms``, ``--out`` or ``--policy``."""
     import subprocess
     import sys
     import tempfile
@@ -911,8 +911,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
     p.add_argument("--trace-dir", default="", help="write each arm's profiled call as a Chrome trace (gzip) here")
     p.add_argument("--compile-cache", default="",
-                   help="folder of portable compile caches (compile-<policy>-<device>.bin): installed before the "
-                        "first arm, rewritten after each compiled arm (first calls only; no timed call changes)")
+                   help="folder of portable compile caches, one per compiled arm (compile-<policy>-<arm>-<device>.bin; "
+                        "else the policy's older compile-<policy>-<device>.bin): each installed before its arm and "
+                        "rewritten after it (first calls only; no timed call changes)")
     p.add_argument("--compile-cache-out", default="", help="write the compile cache here instead (default: --compile-cache)")
     p.add_argument("--same-process", action="store_true",
                    help="time every arm in this process, one after another (default with several arms: a fresh "

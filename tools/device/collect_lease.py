@@ -13,8 +13,8 @@ policy logs and the Chrome traces of the profiled calls get device and date
 nothing recorded before is overwritten. --ship-table also installs the table as
 fq/kernel_tuning/<device>.json after checking it with fq.kernels.read_tuning, merging into a table
 already shipped for the same device (later entries replace earlier ones of the same shape). The
-policies' compile caches that came back beside the archive (compile-<policy>-<device>.bin) are
-copied to .lease_in/, which the next lease carries. Prints what it filed; a JSON that does not name
+policies' compile caches that came back beside the archive (compile-<policy>-<arm>-<device>.bin) are
+copied to .lease_in/, which the next lease carries (an arm's file retires the policy's older one). Prints what it filed; a JSON that does not name
 the commit gets it added under "commit".
 """
 from __future__ import annotations
