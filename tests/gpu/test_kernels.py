@@ -891,7 +891,7 @@ def test_auto_register_a_tiles(rng, m, k, n, bt, split, heuristic_dispatch, tmp_
     _check_linear(y, a, delta, w, s, b, torch.float32)
     wg = [(nm, g) for nm, g in grids if "wgmma" in nm]
     assert len(wg) == 1, grids
-    tmpl = re.search(r"wgmma_ra_kernel<(\d+), (\d+)>", wg[0][0])
+    tmpl = re.search(r"wgmma_ra_kernel<(\d+), (\d+)[,>]", wg[0][0])
     assert tmpl and (int(tmpl.group(1)), int(tmpl.group(2))) == (2, bt), wg
     assert wg[0][1] == (-(-m // bt), -(-n // 128), split), wg
 
