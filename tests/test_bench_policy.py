@@ -551,34 +551,6 @@ def test_stock_forwards_map_the_targets_back_and_keep_lerobots_backbone(tmp_path
     assert res["engine_forwards"] is False and "stock_forwards" in res["written"]
 
 
-_CACHE_PROBE = """
-import sys, torch
-from pathlib import Path
-from torch._dynamo.utils import counters
-from fq.bench.policy import load_compile_cache, save_compile_cache
-mode, path = sys.argv[1], Path(sys.argv[2])
-if mode == "load":
-    print("loaded", load_compile_cache(path)["loaded"])
-f = torch.compile(lambda x, w: (x @ w).t(), backend="inductor")  # an extern matmul: no C++ to build
-x, w = torch.randn(8, 16, generator=torch.Generator().manual_seed(1)), torch.randn(16, 4)
-torch.testing.assert_close(f(x, w), (x @ w).t())
-print("hits", counters["inductor"]["fxgraph_cache_hit"], "misses", counters["inductor"]["fxgraph_cache_miss"])
-if mode == "save":
-    print("saved", save_compile_cache(path))
-"""
-
-
-def _cache_probe(mode, path, cache_dir):
-    import os
-    import subprocess
-    import sys
-    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache_dir), "TORCHINDUCTOR_FX_GRAPH_CACHE": "1"}
-    out = subprocess.run([sys.executable, "-c", _CACHE_PROBE, mode, str(path)], env=env, capture_output=True,
-                         text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out.stdout
-
-
 _TWO_SAVES = """
 import sys, torch
 from torch._dynamo.utils import counters
@@ -587,14 +559,16 @@ from pathlib import Path
 mode, a, b = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
 if mode == "load":
     print("loaded", load_compile_cache(a)["loaded"], load_compile_cache(b)["loaded"])
-x = torch.randn(32, generator=torch.Generator().manual_seed(0))
-f = torch.compile(lambda t: (t.sin() * 2).cos())
-torch.testing.assert_close(f(x), (x.sin() * 2).cos())
+gen = torch.Generator().manual_seed(1)
+x, w, v = torch.randn(8, 16, generator=gen), torch.randn(16, 4, generator=gen), torch.randn(3, 4, generator=gen)
+# extern matmuls and views only: Inductor caches each graph without building C++
+f = torch.compile(lambda x, w: (x @ w).t(), backend="inductor")
+torch.testing.assert_close(f(x, w), (x @ w).t())
 if mode == "save":
     print("a", save_compile_cache(a, fresh=True))
 torch._dynamo.reset()
-g = torch.compile(lambda t: (t.exp() + 3).tanh())
-torch.testing.assert_close(g(x), (x.exp() + 3).tanh())
+g = torch.compile(lambda x, w, v: (v @ (x @ w).t()).t(), backend="inductor")
+torch.testing.assert_close(g(x, w, v), (v @ (x @ w).t()).t())
 if mode == "save":
     print("b", save_compile_cache(b, fresh=True))
 print("hits", counters["inductor"]["fxgraph_cache_hit"], "misses", counters["inductor"]["fxgraph_cache_miss"])
@@ -602,15 +576,20 @@ print("hits", counters["inductor"]["fxgraph_cache_hit"], "misses", counters["ind
 
 
 @pytest.mark.slow
-def test_two_arms_saved_in_one_process_each_keep_their_graphs(tmp_path):
+def test_compile_caches_of_two_arms_saved_in_one_process_load_in_a_fresh_one(tmp_path):
     """Two compiled arms in one process, each saved with fresh=True to its own file (as run()
-    does): a fresh process with an empty Inductor folder of its own loads both and compiles
-    neither graph. (Saved twice without it, torch 2.11 keeps only the second save's graphs
-    loadable: the first arm of a same-process run then recompiled on every later machine.)"""
+    does, named by compile_cache_file): a fresh process with an empty Inductor folder of its own
+    loads both and compiles neither graph. (Saved twice without it, torch 2.11 keeps only the
+    second save's graphs loadable: the first arm of a same-process run then recompiled on every
+    later machine.) No temporary file is left, and a file that is not a cache is refused with its
+    name."""
     import os
     import subprocess
     import sys
-    a, b = tmp_path / "compile-p-a-cpu.bin", tmp_path / "compile-p-b-cpu.bin"
+    from fq.bench.policy import compile_cache_file, load_compile_cache
+    a = compile_cache_file(tmp_path, "groot_n17", "NVIDIA H200", "compiled_bf16")
+    b = compile_cache_file(tmp_path, "groot_n17", "NVIDIA H200", "fq_w4a4")
+    assert (a.name, b.name) == ("compile-groot_n17-compiled_bf16-h200.bin", "compile-groot_n17-fq_w4a4-h200.bin")
     for mode, cache in (("save", "inductor-a"), ("load", "inductor-b")):
         env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / cache), "TORCHINDUCTOR_FX_GRAPH_CACHE": "1"}
         out = subprocess.run([sys.executable, "-c", _TWO_SAVES, mode, str(a), str(b)], env=env, capture_output=True,
@@ -619,25 +598,9 @@ def test_two_arms_saved_in_one_process_each_keep_their_graphs(tmp_path):
         if mode == "save":
             assert "hits 0 misses 2" in out.stdout, out.stdout
             assert "'inductor': 1" in out.stdout.splitlines()[1], out.stdout  # b holds g's graph alone
+            assert a.is_file() and b.is_file() and not list(tmp_path.glob("*.tmp")), list(tmp_path.iterdir())
     assert "loaded {'aot_autograd': 1, 'inductor': 1} {'aot_autograd': 1, 'inductor': 1}" in out.stdout, out.stdout
     assert "hits 2 misses 0" in out.stdout, out.stdout
-
-
-@pytest.mark.slow
-def test_compile_cache_round_trip_in_fresh_processes(tmp_path):
-    """A compile cache saved by one process (fq.bench policy --compile-cache) makes a fresh one,
-    with an empty Inductor cache folder of its own, hit Inductor's compiled graph instead of
-    compiling it; a file that is not a cache is refused with its name."""
-    from fq.bench.policy import compile_cache_file, load_compile_cache
-    path = compile_cache_file(tmp_path, "groot_n17", "NVIDIA H200")
-    assert path.name == "compile-groot_n17-h200.bin"
-    first = _cache_probe("save", path, tmp_path / "inductor-a")
-    assert "hits 0 misses 1" in first, first
-    assert path.exists() and "'inductor': 1" in first, first
-    assert not path.with_name(path.name + ".tmp").exists()
-    second = _cache_probe("load", path, tmp_path / "inductor-b")
-    assert "'inductor': 1" in second.splitlines()[0], second
-    assert "hits 1 misses 0" in second, second
     bad = tmp_path / "compile-pi05-h200.bin"
     bad.write_bytes(b"not a cache")
     with pytest.raises(ValueError, match="compile-pi05-h200.bin"):
