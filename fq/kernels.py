@@ -215,6 +215,22 @@ def read_tuning(path: Path | str) -> tuple[str, list[tuple[int, ...]]]:
     return doc["device"], rows
 
 
+def tuning_gains(path: Path | str) -> list[dict]:
+    """What one dispatch-table file buys, entry by entry: its device, bits (16: W4A16), M, K, N,
+    shape label, kind, and the measured times of the entry and of the automatic choice in the same
+    sweep (``us``, ``auto_us``; None where the file has none), with ``speedup`` = auto_us / us.
+    The file is checked by :func:`read_tuning` first (its errors name the file and the entry)."""
+    device, rows = read_tuning(path)
+    out = []
+    for e, r in zip(json.loads(Path(path).read_text())["configs"], rows):
+        us, auto = e.get("us"), e.get("auto_us")
+        timed = all(isinstance(v, (int, float)) and v > 0 for v in (us, auto))
+        out.append({"device": device, "bits": r[0], "M": r[1], "K": r[2], "N": r[3], "kind": r[4],
+                    "shape": e.get("shape") or f"{r[2]}x{r[3]}", "us": us, "auto_us": auto,
+                    "speedup": auto / us if timed else None})
+    return out
+
+
 def install_tuning(files: list[Path] | None = None) -> dict[str, int]:
     """Install the dispatch tables of ``files`` (default :func:`tuning_files`) into the loaded
     extension, replacing what it held for their devices; ``files=[]`` clears every device's

@@ -38,6 +38,7 @@ OVERHEAD_LABEL = {"compiled_bf16": "compiled BF16", "fq_w8a8": "FQ W8A8", "fq_w4
 KERNEL_M = 16                   # token count shown for the GEMM-level speedups (batch-1 action expert scale)
 ARM_LABEL = {"eager_bf16": "BF16 PyTorch", "compiled_bf16": "TRT BF16", "fq_w8a8": "FQ W8A8", "fq_w4a4": "FQ W4A4",
              "fq_w4a4_od8": "FQ W4A4 + o/d INT8"}
+TABLE_PRECISION = {4: "FQ W4A4", 8: "FQ W8A8", 16: "W4A16 (modulation)"}  # a table entry's bits
 PNG_PREVIEW = False
 
 # %%
@@ -52,7 +53,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from fq import figures, latex, report
+from fq import figures, kernels, latex, report
 from fq.adapters.minilm import batches, load_minilm, load_sentences, minilm_sites, run_forward
 from fq.model import calibrate, quantize_model
 from fq.presets import load_preset
@@ -275,6 +276,30 @@ else:
     latex.write_fragment(r"\noindent\emph{GEMM-level kernel benchmark: not run here (no GPU; the gpu tier runs "
                          r"\texttt{python -m fq.bench kernels}).}", "fig_kernels")
     print("not run here: no kernel benchmark results under results/bench (the gpu tier runs `python -m fq.bench kernels`)")
+
+# %% [markdown]
+# ## What the measured dispatch tables buy
+# Each shipped table (`fq/kernel_tuning/<device>.json`) names, for the policies' GEMM shapes at
+# their token counts, the kernel configuration a sweep on that GPU found faster than the automatic
+# choice; the bar is the automatic choice's time over the entry's, both measured in that sweep
+# (same integer sums and epilogue, so the same output bits for the integer GEMMs).
+
+# %%
+gain_rows = [dict(g, precision=TABLE_PRECISION[g["bits"]], gemm=f"{g['shape']} @ {g['M']}")
+             for f in kernels.tuning_files() for g in kernels.tuning_gains(f) if g["speedup"]]
+if gain_rows:
+    import altair as alt
+    gdf = pd.DataFrame(gain_rows)
+    gchart = alt.vconcat(*(figures.grouped_bars(gdf[gdf.device == dev], x="gemm", y="speedup", color="precision",
+                                                fmt=".2f", width=620, height=150, title=dev,
+                                                y_title="automatic / table time",
+                                                x_title="GEMM (K x N or shape) @ tokens")
+                           for dev in dict.fromkeys(gdf.device))).properties(
+        title="Speedup of the dispatch-table entries over the automatic kernel choice (kernel sweeps, GPU tier)")
+    figures.save(gchart, "fig_dispatch_tables", png=PNG_PREVIEW)
+    display(gdf.pivot_table(index=["device", "precision", "M", "shape"], values=["us", "auto_us", "speedup"]).round(2))
+else:
+    print("not run here: no measured dispatch table under fq/kernel_tuning")
 
 # %% [markdown]
 # ## The CPU's share of a compiled call

@@ -697,3 +697,33 @@ def test_policy_main_runs_each_arm_in_its_own_process_on_tiny_cpu(tmp_path):
         assert arm["process_s"] > arm["build_s"] > 0
     assert rec["arms"]["fq_w4a4"]["gate"]["pass"]
     assert "[1/2] eager_bf16" in out.stdout and "[2/2] fq_w4a4" in out.stdout
+
+
+def test_each_arms_process_gets_every_option_but_policy_arms_out_and_same_process():
+    """child_argv, read off the parser: every option set to a value other than its default is
+    forwarded, parses back to the same value in the child, and the options run_arm_processes sets
+    itself (or that choose the processes) are not; an option at its default may be left out."""
+    import argparse
+    from fq.bench.policy import _NOT_FORWARDED, child_argv, parser
+    p = parser()
+    argv, expect = ["--policy", "pi05", "--arms", "compiled_bf16,fq_w4a4", "--out", "o"], {}
+    for act in p._actions:
+        if not act.option_strings or isinstance(act, argparse._HelpAction) or act.dest in _NOT_FORWARDED:
+            continue
+        if act.nargs == 0:
+            argv.append(act.option_strings[0])
+            expect[act.dest] = not act.default
+        else:
+            value = (next(c for c in act.choices if c != act.default) if act.choices else
+                     7 if act.type is int else f"v-{act.dest}")
+            argv += [act.option_strings[0], str(value)]
+            expect[act.dest] = value
+    a = p.parse_args(argv)
+    child = child_argv(p, a)
+    back = vars(p.parse_args(["--policy", "pi05", *child]))
+    assert {k: back[k] for k in expect} == expect
+    assert not any(f in child for f in ("--policy", "--arms", "--out", "--same-process")), child
+    assert "--stock-forwards" in child and "--trace-dir" in child
+    plain = child_argv(p, p.parse_args(["--policy", "pi05"]))
+    assert "--stock-forwards" not in plain and "--trace-dir" not in plain and "--warmup" not in plain
+    assert vars(p.parse_args(["--policy", "pi05", *plain])) == vars(p.parse_args(["--policy", "pi05"]))

@@ -308,3 +308,27 @@ def test_retune_table_takes_each_shape_from_its_newest_sweep(tmp_path):
     other.write_text(json.dumps({"device": "NVIDIA A100-SXM4-80GB", "sms": 108, "sweep": []}))
     with pytest.raises(ValueError, match="other.json"):
         rt.newest_records([new, other], DEV)
+
+
+def test_tuning_gains_lists_each_entry_with_its_measured_speedup(tmp_path):
+    """tuning_gains: one row per entry, in file order, its speedup the automatic choice's time over
+    the entry's (None where a time is missing); a bad file is refused by read_tuning's check."""
+    import random
+    from fq.kernels import KernelTuningError, tuning_gains
+    rng = random.Random()
+    us, auto = rng.uniform(2, 50), rng.uniform(2, 50)
+    doc = {"device": "NVIDIA H100 80GB HBM3", "configs": [
+        {"bits": 4, "M": 167, "K": 2048, "N": 12288, "kind": 10, "p": [1, 3, 128], "split": 0, "us": us,
+         "auto_us": auto, "shape": "2048x12288"},
+        {"bits": 16, "M": 1, "K": 1536, "N": 3072, "kind": 9, "p": [1, 1, 1]}]}
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps(doc))
+    a, b = tuning_gains(f)
+    assert (a["device"], a["bits"], a["M"], a["K"], a["N"], a["kind"], a["shape"]) == \
+        ("NVIDIA H100 80GB HBM3", 4, 167, 2048, 12288, 10, "2048x12288")
+    assert a["speedup"] == pytest.approx(auto / us)
+    assert b["shape"] == "1536x3072" and b["us"] is None and b["speedup"] is None
+    doc["configs"][0]["kind"] = 12
+    f.write_text(json.dumps(doc))
+    with pytest.raises(KernelTuningError, match=r"t\.json: configs\[0\]"):
+        tuning_gains(f)

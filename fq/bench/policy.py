@@ -885,7 +885,8 @@ def component_table(result: dict) -> list[str]:
     return lines
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
+    """The command line of ``python -m fq.bench policy``."""
     p = argparse.ArgumentParser(prog="python -m fq.bench policy", description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, choices=["groot_n17", "pi05"])
     p.add_argument("--arms", default=",".join(ARMS))
@@ -918,19 +919,36 @@ def main(argv=None) -> int:
     p.add_argument("--same-process", action="store_true",
                    help="time every arm in this process, one after another (default with several arms: a fresh "
                         "process per arm, so no arm runs after another's compile workers, caches and allocations)")
+    return p
+
+
+# what run_arm_processes sets for each child itself, and the choice of child processes
+_NOT_FORWARDED = ("policy", "arms", "out", "same_process")
+
+
+def child_argv(p: argparse.ArgumentParser, a: argparse.Namespace) -> list[str]:
+    """The options of ``a`` (parsed by ``p``) that each arm's process gets: every option of the
+    parser, as parsed, but the policy, the arms, the output folder and ``--same-process``. Read
+    from the parser, so an option added to it reaches the children without being listed here."""
+    out: list[str] = []
+    for act in p._actions:
+        if not act.option_strings or act.dest in _NOT_FORWARDED or act.dest == "help":
+            continue
+        value, flag = getattr(a, act.dest), act.option_strings[-1]
+        if act.nargs == 0:  # a switch (store_true)
+            if value != act.default:
+                out.append(flag)
+        elif value is not None and value != "":
+            out += [flag, str(value)]
+    return out
+
+
+def main(argv=None) -> int:
+    p = parser()
     a = p.parse_args(argv)
     arms = a.arms.split(",")
     if len(arms) > 1 and not a.same_process:
-        child = ["--size", a.size, "--device", a.device, "--seed", str(a.seed), "--compile-mode", a.compile_mode,
-                 "--fp32-matmul", a.fp32_matmul, "--compile-scope", a.compile_scope,
-                 "--compile-backend", a.compile_backend, "--guards", a.guards, "--profile-calls", str(a.profile_calls)]
-        for flag, value in (("--warmup", a.warmup), ("--iterations", a.iterations), ("--trace-dir", a.trace_dir),
-                            ("--compile-cache", a.compile_cache), ("--compile-cache-out", a.compile_cache_out)):
-            if value not in (None, ""):
-                child += [flag, str(value)]
-        if a.stock_forwards:
-            child.append("--stock-forwards")
-        run_arm_processes(a.policy, arms, child, Path(a.out))
+        run_arm_processes(a.policy, arms, child_argv(p, a), Path(a.out))
         return 0
     run(a.policy, arms, size=a.size, device=a.device, seed=a.seed, warmup=a.warmup,
         iterations=a.iterations, out_dir=Path(a.out), compile_mode=a.compile_mode, compile_backend=a.compile_backend,
