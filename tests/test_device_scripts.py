@@ -165,7 +165,8 @@ def test_a_short_lease_keeps_the_policies_their_time(tmp_path):
 
 def test_a_lease_without_the_policies_sweeps_with_all_of_it(tmp_path):
     stdout, sweeps, policy = _lease(tmp_path, 600, PARTS="sweep")
-    assert sweeps == ["80 50 41", "40 w4a16"] and policy is None
+    # all four token counts by default, 600 / (3 x 4) = 50 s a part
+    assert sweeps == ["50 50 41 167 712", "40 w4a16"] and policy is None
     # the reserve can be named: 600 - 420 leaves 180 s, 30 s a part for both token counts
     stdout, sweeps, policy = _lease(tmp_path / "r", 600, PARTS="sweep policy", POLICIES="pi05", POLICY_RESERVE_S="420")
     assert sweeps[0] == "30 50 41" and policy is not None

@@ -20,8 +20,9 @@
 # 7. (PARTS with "stock") GR00T's compiled BF16 arm with lerobot's own backbone forward (--stock-forwards):
 #    the layout forward's A/B, beside part 3's GR00T record.
 # SWEEP_FLAGS (e.g. "--sweep-prologue": each configuration timed behind its prologue) go to every sweep.
-# PARTS (default "tests sweep policy guards layout") picks the parts, SWEEP_MS (default "50 41") the token counts
-# swept, most needed first (a short lease keeps the first ones); TABLE names a dispatch table to
+# PARTS (default "tests sweep policy guards layout") picks the parts, SWEEP_MS (default "50 41 167 712") the token
+# counts swept, most needed first (a short lease keeps the first ones; on the H100 on 2026-12-22 each took 11-16 s,
+# and the largest gains over the automatic choice were at 167 and 712 tokens); TABLE names a dispatch table to
 # start from (the sweep merges into a copy of it).
 # The policies' compile caches: carry ".lease_in" (collect_lease.py puts them there) and each policy's
 # first calls skip Inductor's work; the caches the policy part writes come back as $OUT/compile-*.bin,
@@ -75,7 +76,7 @@ reserve=0
 sweep_left() { echo $(( $(left) - reserve )); }
 # token counts most needed first (pi0.5's expert, then GR00T's DiT); a short lease drops them from
 # the end until each of its sweep parts keeps 30 s
-read -ra msa <<<"${SWEEP_MS:-50 41}"
+read -ra msa <<<"${SWEEP_MS:-50 41 167 712}"
 while (( ${#msa[@]} > 1 && $(sweep_left) / (3 * ${#msa[@]}) < 30 )); do unset 'msa[-1]'; done
 ms="${msa[*]}"
 part=$(( $(sweep_left) / (3 * ${#msa[@]}) )); [[ $part -gt 80 ]] && part=80
