@@ -146,10 +146,13 @@ def test_timed_targets_count_calls_and_restore(policy):
     assert torch.equal(sample_actions(model, obs, noise), ref)
 
 
-def test_compile_model_guards_tensors_only_skips_the_module_attribute_guards():
-    """guards="tensors": a compiled target no longer re-checks a module's Python attributes at
-    each call (the fq modules hold several per site), so changing one after compiling is not
-    seen; the default keeps every guard and recompiles."""
+def test_compile_model_guard_filters_skip_the_module_guards_and_keep_the_inputs():
+    """guards="tensors" and "modules": a compiled target no longer re-checks a module's Python
+    attributes at each call (the fq modules hold several per site), so changing one after
+    compiling is not seen; the default keeps every guard and recompiles. "modules" also drops the
+    guards on parameters and buffers alike, where "tensors" keeps the buffers' (the fq arms'
+    weights) and drops the parameters' (the float arms'); both keep the input's, so an input of
+    another shape still recompiles."""
     from torch._dynamo.utils import counters
 
     from fq.bench.policy import compile_model
@@ -158,11 +161,12 @@ def test_compile_model_guards_tensors_only_skips_the_module_attribute_guards():
         def __init__(self):
             super().__init__()
             self.lin, self.k = torch.nn.Linear(4, 4), 2
+            self.register_buffer("shift", torch.randn(4))
 
         def forward(self, x):
-            return self.lin(x) * self.k
+            return (self.lin(x) + self.shift) * self.k
     x = torch.randn(3, 4)
-    for guards, seen in (("all", True), ("tensors", False)):
+    for guards, seen in (("all", True), ("tensors", False), ("modules", False)):
         m = Scaled()
         ref = m(x)
         torch._dynamo.reset()
@@ -173,11 +177,16 @@ def test_compile_model_guards_tensors_only_skips_the_module_attribute_guards():
         out = m.forward(x)
         assert torch.allclose(out, ref * 1.5) is seen, guards
         assert (counters["stats"]["unique_graphs"] == 2) is seen, (guards, dict(counters["stats"]))
-    with pytest.raises(ValueError, match="guards must be one of all, tensors"):
+        graphs = counters["stats"]["unique_graphs"]
+        y = torch.randn(5, 4)
+        # the input's guard holds: a new graph, traced from the module as it is now
+        torch.testing.assert_close(m.forward(y), m.lin(y).add(m.shift) * 3)
+        assert counters["stats"]["unique_graphs"] == graphs + 1, guards
+    with pytest.raises(ValueError, match="guards must be one of all, tensors, modules"):
         compile_model(Scaled(), (("", "forward"),), "default", backend="eager", guards="none")
 
 
-def _compile_check(policy, backend):
+def _compile_check(policy, backend, guards="all"):
     from torch._dynamo.utils import counters
 
     from fq.bench.policy import compile_model
@@ -187,7 +196,7 @@ def _compile_check(policy, backend):
     ref = sample_actions(model, obs, noise)
     torch._dynamo.reset()
     counters.clear()
-    compile_model(model, adapter.compile_targets, "default", backend=backend)
+    compile_model(model, adapter.compile_targets, "default", backend=backend, guards=guards)
     for _ in range(2):
         out = sample_actions(model, obs, noise)
         torch.testing.assert_close(out, ref, rtol=1e-4, atol=1e-5)
@@ -195,11 +204,15 @@ def _compile_check(policy, backend):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", ["groot_n17", "pi05"])
-def test_compiled_targets_match_eager_dynamo(policy):
-    """Per-component compile (dynamo with the eager backend) gives the uncompiled actions; pi0.5's
-    three targets trace whole: one graph each, denoise_step's reused for all steps."""
-    adapter, stats, breaks = _compile_check(policy, "eager")
+@pytest.mark.parametrize("policy,guards", [("groot_n17", "all"), ("pi05", "all"), ("groot_n17", "modules"),
+                                           ("pi05", "modules")])
+def test_compiled_targets_match_eager_dynamo(policy, guards):
+    """Per-component compile (dynamo with the eager backend) gives the uncompiled actions, also with
+    the modules' guards dropped (the calls then rely on every target seeing its modules as they were
+    when compiled: the per-observation caches and each step's state must not be module attributes
+    that change between calls); pi0.5's three targets trace whole: one graph each, denoise_step's
+    reused for all steps."""
+    adapter, stats, breaks = _compile_check(policy, "eager", guards)
     if policy == "pi05":
         assert stats["unique_graphs"] == len(adapter.compile_targets)
         assert not breaks

@@ -117,7 +117,7 @@ def fast_build_preset(name: str):
     return replace(p, overrides=ovs, name=p.name + "+fastbuild")
 
 
-GUARDS = ("all", "tensors")
+GUARDS = ("all", "tensors", "modules")
 
 
 def _check_guards(guards: str) -> None:
@@ -239,15 +239,21 @@ def prepare_for_latency(adapter, model, engine_forwards: bool = True) -> str | N
 def compile_model(model, targets, mode: str, backend: str = "inductor", guards: str = "all") -> None:
     """Wrap each (submodule path, method) the adapter names with torch.compile (``backend``
     passed through: "eager" traces with dynamo only, for fast checks). ``guards``: "all" keeps
-    Dynamo's guards; "tensors" keeps only those on tensors (``torch.compiler.keep_tensor_guards_unsafe``:
-    no re-check of module attributes and globals at every call, so nothing may change them after
-    compiling). Every compiled arm of a run gets the same setting."""
+    Dynamo's guards; "tensors" keeps only those on tensors (``torch.compiler.keep_tensor_guards_unsafe``),
+    which drops the guards on ``nn.Parameter``s but keeps those on module buffers: the float arms'
+    weights are parameters, the fq arms' are buffers, so it favours the float arms; "modules" drops
+    every guard whose source is a module, its attributes, parameters and buffers alike
+    (``torch.compiler.skip_guard_on_all_nn_modules_unsafe``), and keeps those on the call's inputs
+    and globals: the same for every arm. Either filter means nothing may change a module after
+    compiling. Every compiled arm of a run gets the same setting."""
     _check_guards(guards)
     kw: dict = {"mode": mode}
-    if guards == "tensors":  # torch.compile takes a mode or options: the mode's options, plus the filter
+    if guards != "all":  # torch.compile takes a mode or options: the mode's options, plus the filter
         from torch._inductor import list_mode_options
         opts = dict(list_mode_options(mode)) if backend == "inductor" else {}
-        kw = {"options": {**opts, "guard_filter_fn": torch.compiler.keep_tensor_guards_unsafe}}
+        keep = {"tensors": torch.compiler.keep_tensor_guards_unsafe,
+                "modules": torch.compiler.skip_guard_on_all_nn_modules_unsafe}[guards]
+        kw = {"options": {**opts, "guard_filter_fn": keep}}
     for path, method in targets:
         mod = model.get_submodule(path) if path else model
         setattr(mod, method, torch.compile(getattr(mod, method), backend=backend, dynamic=False, **kw))
@@ -902,8 +908,9 @@ def parser() -> argparse.ArgumentParser:
                    help="compile the adapter's per-component targets, or its whole-call targets")
     p.add_argument("--compile-backend", default="inductor", help="torch.compile backend ('eager': dynamo only)")
     p.add_argument("--guards", default="all", choices=GUARDS,
-                   help="Dynamo guards of every compiled arm: all, or tensors only (no per-call re-check of "
-                        "module attributes: the fq modules add guards per site)")
+                   help="Dynamo guards of every compiled arm: all; tensors (tensor guards only, parameters' "
+                        "dropped, buffers' kept: favours the float arms, whose weights are parameters); modules "
+                        "(none on modules, their attributes, parameters or buffers: the same for every arm)")
     p.add_argument("--stock-forwards", action="store_true",
                    help="every arm with lerobot's own forwards where the adapter has an engine-style one "
                         "(GR00T's backbone layout forward): their A/B")

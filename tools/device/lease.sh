@@ -15,7 +15,7 @@
 #    measures the policies with the heuristic dispatch rather than a table it has no time to use.
 #    (PARTS with "reversed": the same arms again in the reverse order, on the warm caches);
 # 4. (PARTS with "bench") the kernel benchmark's main table with that table installed;
-# 5. (PARTS with "guards") pi0.5's compiled BF16 and W4A4 arms with --guards tensors;
+# 5. (PARTS with "guards") the policies' compiled BF16 and W4A4 arms with --guards modules (GUARDS);
 # 6. (PARTS with "layout") GR00T's backbone layout forward on the GPU (tests/gpu/test_layout_forward.py);
 # 7. (PARTS with "stock") GR00T's compiled BF16 arm with lerobot's own backbone forward (--stock-forwards):
 #    the layout forward's A/B, beside part 3's GR00T record.
@@ -117,13 +117,15 @@ if [[ "$parts" == *" reversed "* && $(left) -ge 120 ]]; then
   OUT="$WORK/policy-reversed" ARMS="$rev" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 COMPILE_CACHE_IN="$lease_out" \
     COMPILE_CACHE_OUT=/tmp/fq_cache_extra tools/device/policy_bench.sh $policies
 fi
-# 5. (PARTS with "guards", default) pi0.5's two arms again with Dynamo's tensor guards only: how much
-#    of the fq arm's time between and inside the compiled targets is the per-call re-check of the
-#    fq modules' attributes (docs/latency.md). It runs only on time the policies left (none in a
-#    lease of 540 s; a second call on a warm machine: PARTS="guards" or PARTS="policy guards")
+# 5. (PARTS with "guards", default) the policies' two arms again with Dynamo's guards filtered
+#    (GUARDS, default "modules": none on the modules, the same for every arm; "tensors": tensor guards
+#    only, which keeps the fq modules' buffers and drops the float weights' parameters), on
+#    GUARDS_POLICIES (default: POLICIES): how much of each arm's host time per call is Dynamo's guard
+#    evaluation (docs/latency.md). It runs only on time the policies left (a second call on a warm
+#    machine: PARTS="guards" or PARTS="policy guards")
 if [[ "$parts" == *" guards "* && $(left) -ge 150 ]]; then
   OUT="$WORK/policy-guards" ARMS="compiled_bf16,fq_w4a4" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
-    COMPILE_CACHE_OUT=/tmp/fq_cache_extra EXTRA="--guards tensors" tools/device/policy_bench.sh pi05
+    COMPILE_CACHE_OUT=/tmp/fq_cache_extra EXTRA="--guards ${GUARDS:-modules}" tools/device/policy_bench.sh ${GUARDS_POLICIES:-$policies}
 fi
 # 6. (PARTS with "layout", default) the layout forward of GR00T's backbone against lerobot's on CUDA,
 #    and compiled as one CUDA-graphed graph (the CPU twin runs in CI); with the time left only
