@@ -93,6 +93,44 @@ def int8_rate():
     return 2 * n ** 3 / (t * 1e-6) / 1e12
 
 
+def launch_floor(log=print) -> dict:
+    """Per-launch floor, us: each op at its smallest shape (one 64-channel token, a 64 x 128
+    weight), timed as every row is (60 dependent calls in one CUDA graph, median of 7 replays), so
+    the time is launch, fill and drain with no work to speak of. It bounds what any kernel of the
+    kind costs at batch 1, and with a policy's launch counts what its launches cost before a byte
+    moves. Keys: "elementwise" (x + 1 on 64 bf16 values: the smallest kernel node), "bf16_linear"
+    (cuBLAS, 16 tokens), "prologue" (1 token, beta 64, INT4), "w4a4_gemm" (automatic choice, 16
+    tokens, K 128, N 64), "w4a4_ra" (kind 10 with one consumer warpgroup and a 16-token tile: the
+    policies' kernel at 41-50 tokens) and "w4a4_linear" (prologue then GEMM, as a policy's site)."""
+    from fq import kernels
+    from fq.quant import pack_int4
+    g = torch.Generator(device="cuda").manual_seed(7)
+    M, K, N = 16, 128, 64
+    x = torch.randn(M, K, device="cuda", dtype=torch.bfloat16, generator=g)
+    x1 = x[:1, :64].contiguous()
+    wb = torch.randn(N, K, device="cuda", dtype=torch.bfloat16, generator=g)
+    w4 = pack_int4(torch.randint(-7, 8, (N, K), device="cuda", dtype=torch.int8, generator=g))
+    s = torch.rand(N, device="cuda", generator=g) * 1e-2 + 1e-3
+    b = torch.randn(N, device="cuda", generator=g)
+    inv = torch.rand(K, device="cuda", generator=g) + 0.5
+    C, D = torch.ops.fq.prologue(x, inv, 64, 4, 1.0)
+    fns = {
+        "elementwise": lambda: x1.add(1),
+        "bf16_linear": lambda: torch.nn.functional.linear(x, wb),
+        "prologue": lambda: torch.ops.fq.prologue(x1, inv[:64], 64, 4, 1.0),
+        "w4a4_gemm": lambda: torch.ops.fq.w4a4_linear(C, D, w4, s, b, None),
+        "w4a4_ra": lambda: _linear_cfg(C, D, w4, s, b, 4, 10, 1, 1, 16, None, 0),
+        "w4a4_linear": lambda: kernels.quant_linear(x, inv, 64, 4, w4, s, b),
+    }
+    out = {}
+    for key, fn in fns.items():
+        out[key], err = _try(fn)
+        if err:
+            out[f"{key}_err"] = err
+        log(f"launch floor {key}: {out[key]} us" + (f" ({err})" if err else ""))
+    return out
+
+
 def device_slug(name: str) -> str:
     """The short device name in result file names (NVIDIA H100 80GB HBM3 -> h100)."""
     s = name.lower().replace("nvidia", "").strip()
@@ -714,6 +752,8 @@ def main(argv=None) -> int:
                     "its prologue in front (prologue + GEMM, as the linear columns), not back to back alone")
     ap.add_argument("--pdl-ab", action="store_true", help="also time W4A4/W8A8 with programmatic dependent launch off")
     ap.add_argument("--no-w4a16", action="store_true")
+    ap.add_argument("--floor", action="store_true", help="also time each op's per-launch floor (its smallest "
+                    "shape: launch, fill and drain; launch_floor)")
     ap.add_argument("--skip-kinds", default="", help="comma-separated linear_cfg kinds the sweep leaves out (10w3: kind 10's three-consumer tiles)")
     ap.add_argument("--no-rows", action="store_true", help="skip the main table (with --sweep: tune only)")
     ap.add_argument("--policy-shapes", default="", help="comma-separated policy-bench JSON files: also time their "
@@ -744,6 +784,7 @@ def main(argv=None) -> int:
     bw = copy_bandwidth()
     rate = int8_rate()
     print(f"copy bandwidth {bw:.3f} TB/s (read+write); int8 torch._int_mm 8192^3 {rate:.0f} TOPS", flush=True)
+    floor = launch_floor() if args.floor else {}
     rows = [] if args.no_rows else run_shapes(shapes, ms, bw, rate, pdl_ab=args.pdl_ab)
     skip = kernels.parse_kind_units(args.skip_kinds, "--skip-kinds")
     sweep = []
@@ -771,7 +812,7 @@ def main(argv=None) -> int:
            "torch": torch.__version__,
            "kernels": kernels.build_info(), "copy_TBps": bw, "int8_TOPS": rate,
            "method": "CUDA graph of 60 calls, median of 7 replays, 6 weight copies rotated", "rows": rows,
-           "w4a16": w4a16, "sweep": sweep, "policy_shapes": pol, "targets": tg, "dispatch_table": tuned}
+           "launch_floor_us": floor, "w4a16": w4a16, "sweep": sweep, "policy_shapes": pol, "targets": tg, "dispatch_table": tuned}
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     # without the main table the file must not replace the day's full run
