@@ -57,16 +57,20 @@ CASES = [
     ((4, 167, 2048, 12288, H100, True, False), [10, 1, 2, 64, 0]),    # no 256-token tile for 167 tokens
     ((4, 167, 6144, 2048, H100, True, False), [10, 1, 2, 64, 2]),     # 48 tiles: split-K in two
     ((4, 100, 4096, 1024, H100, True, False), [10, 1, 2, 64, 4]),     # 16 tiles: four (at most 4 above 64)
-    # kind 10 at 64 tokens or fewer: wide outputs, long K, or N >= 4096 above 32 tokens
+    # kind 10 at 64 tokens or fewer: every shape above 32 tokens, with one consumer warpgroup (64
+    # weight rows) where those tiles make one wave; wide outputs or long K at 32 tokens or fewer
     ((4, 16, 2048, 12288, H100, True, False), [10, 1, 2, 16, 0]),
-    ((4, 41, 1536, 4608, H100, True, False), [10, 1, 2, 48, 0]),
-    ((4, 50, 1024, 8192, H100, True, False), [10, 1, 2, 64, 0]),
-    ((4, 64, 2048, 4096, H100, True, False), [10, 1, 2, 64, 4]),      # 32 tiles: split 4
+    ((4, 41, 1536, 4608, H100, True, False), [10, 1, 1, 48, 0]),      # 72 tiles of 64 rows
+    ((4, 41, 6144, 1536, H100, True, False), [10, 1, 1, 48, 4]),      # 24 tiles: split 4 (its H100 entry)
+    ((4, 50, 1024, 8192, H100, True, False), [10, 1, 1, 64, 0]),      # 128 tiles: one wave
+    ((4, 50, 2048, 32768, H100, True, False), [10, 1, 2, 64, 0]),     # 512 tiles of 64 rows: two warpgroups
+    ((4, 64, 2048, 4096, H100, True, False), [10, 1, 1, 64, 2]),      # 64 tiles: split 2
+    ((4, 64, 2048, 2048, H100, True, False), [10, 1, 1, 64, 4]),      # 32 tiles: split 4
     ((4, 16, 16384, 2048, H100, True, False), [10, 1, 2, 16, 8]),     # 16 tiles, K >= 16384: split 8
-    # the small-M kernel keeps the narrow outputs at short K (and every INT8 one at 16 tokens)
+    # the small-M kernel keeps the narrow outputs at short K up to 32 tokens (and every INT8 one at
+    # 16 tokens)
     ((4, 16, 1536, 4608, H100, True, False), [1, 2, 4, 1, 0]),        # N >= 4608 at 16 tokens: 64-row CTAs
-    ((4, 41, 6144, 1536, H100, True, False), [1, 6, 2, 4, 0]),        # 48-token groups, split 4
-    ((4, 64, 2048, 2048, H100, True, False), [1, 8, 2, 4, 0]),        # 64 CTAs: split 4
+    ((4, 32, 2048, 2048, H100, True, False), [1, 4, 2, 1, 0]),        # 32-token groups
     ((8, 16, 2048, 12288, H100, True, False), [1, 2, 4, 1, 0]),
     # INT8 above 64 tokens stays on kind 3 (split-K from K = 4096)
     ((8, 256, 6144, 2048, H100, True, False), [3, 1, 2, 64, 2]),

@@ -196,17 +196,23 @@ fqk::WgmmaCfg wgmma_auto(int64_t M, int64_t N, int64_t K, int sms, int wbits) {
 }
 
 // Kind 10, the INT4 weights as wgmma's register operand, in the automatic choice (sm_90): above
-// 64 tokens always; at 64 tokens or fewer for outputs of 8192 or more, K of 16384 or more, and
-// outputs of 4096 or more above 32 tokens, where the H200 sweeps of 2026-12-21 found it ahead of
-// both small-M kernels' and kind 3's automatic choices (results/bench/sweep-main-h200-2026-12-21.json at
-// 16 and 64 tokens, sweep-m41-/sweep-m50-: 14 shapes, 0.67-0.95x their time, geometric mean 0.87x;
-// narrower outputs at short K stayed faster on the small-M kernels, by up to 1.36x).
+// 32 tokens always; at 32 tokens or fewer for outputs of 8192 or more and K of 16384 or more, where
+// the H200 sweeps of 2026-12-21 found it ahead of both small-M kernels' and kind 3's automatic
+// choices (results/bench/sweep-main-h200-2026-12-21.json at 16 and 64 tokens, sweep-m41-/sweep-m50-:
+// 14 shapes, 0.67-0.95x their time, geometric mean 0.87x). Narrower outputs at short K then stayed
+// faster on the small-M kernels at 41 and 50 tokens (by up to 1.36x); after the register-A kernel's
+// two-stage batches and staged epilogue (sessions 25-26) the H100 sweeps of 2026-12-22 at those
+// token counts found kind 10 with one consumer warpgroup faster at all eight INT4 shapes, narrow
+// ones included (wgmma_ra_auto).
 bool auto_takes_ra(int64_t M, int64_t N, int64_t K) {
-  return M > 64 || N >= 8192 || K >= 16384 || (M > 32 && N >= 4096);
+  return M > 32 || N >= 8192 || K >= 16384;
 }
 
-// Kind 10's tile: two consumer warpgroups (128 weight rows) per CTA; at 64 tokens or fewer one token
-// tile of 16, 32, 48 or 64 that holds the batch; above, the token tile (64, 128 or 256, at most 63
+// Kind 10's tile: two consumer warpgroups (128 weight rows) per CTA, but one (64 rows) at 33-64
+// tokens where the 64-row tiles make at most one wave (the H100 sweeps of 2026-12-22 at 41 and 50
+// tokens, sweep-m41/-m50-h100-2026-12-22.json: the fastest configuration at all eight INT4 shapes,
+// 5-25% before two warpgroups and 8-30% before the small-M kernel, with the split-K below); at 64
+// tokens or fewer one token tile of 16, 32, 48 or 64 that holds the batch; above, the token tile (64, 128 or 256, at most 63
 // token rows past the batch, as the sweeps time them) of the fewest tile-waves weighted by a
 // per-tile efficiency; split-K where the tiles fill at most half a wave and K >= 2048, the split
 // min(SMs / tiles, 4, chunks / 2) (8 for K >= 16384 at 64 tokens or fewer). Fitted on the H200
@@ -217,7 +223,8 @@ bool auto_takes_ra(int64_t M, int64_t N, int64_t K) {
 // 1024 tokens, 1.06x and 1.12x, where kind 3's 128 x 256 tile wins, 2048 x 12288 at 167, 1.05x,
 // 2048 x 49152 at 167 and 4096 x 1024 at 256, 1.01x).
 fqk::WgmmaCfg wgmma_ra_auto(int64_t M, int64_t N, int64_t K, int sms) {
-  const int64_t rows = (N + 127) / 128;
+  const int wgn = (M > 32 && M <= 64 && (N + 63) / 64 <= sms) ? 1 : 2;
+  const int64_t rows = (N + 64 * wgn - 1) / (64 * wgn);
   int bt = 64;
   int64_t tiles = 0;
   if (M <= 64) {
@@ -234,7 +241,7 @@ fqk::WgmmaCfg wgmma_ra_auto(int64_t M, int64_t N, int64_t K, int sms) {
       if (cost < best * 0.999) { best = cost; bt = c.bt; tiles = t; }
     }
   }
-  fqk::WgmmaCfg c{1, 2, bt};
+  fqk::WgmmaCfg c{1, wgn, bt};
   c.ra = true;
   const int64_t kc = (K + 127) / 128;
   if (2 * tiles <= sms && K >= 2048) {
@@ -246,8 +253,7 @@ fqk::WgmmaCfg wgmma_ra_auto(int64_t M, int64_t N, int64_t K, int sms) {
 }
 
 // Kind 0: the wgmma kernel above 64 tokens, and from 33 tokens where it wins on the H100: wide
-// N, or INT8 weights short enough in K (INT4 at narrow N stays on the small-M kernel: its
-// unpack costs the wgmma consumers more than the tile saves).
+// N, or INT8 weights short enough in K (on sm_90 INT4 from 33 tokens takes kind 10 before this).
 bool auto_takes_wgmma(int64_t M, int64_t N, int64_t K, int wbits) {
   return M > 64 || (M > 32 && (N > 4096 || (wbits == 8 && K < 12288)));
 }

@@ -862,26 +862,30 @@ def test_auto_wgmma_split_k(rng, bits, m, k, n, split, heuristic_dispatch, tmp_p
     assert len(wg) == 1 and wg[0][2] == split, grids
 
 
-@pytest.mark.parametrize("m,k,n,bt,split", [
-    (256, 2048, 4096, 64, 1),     # 128 tiles of 64 tokens x 128 rows: one wave
-    (256, 1536, 4608, 128, 1),    # 144 tiles of 64 would take two waves, 72 of 128 one
-    (1024, 2048, 12288, 256, 1),  # 384 tiles of 256 (3 waves) against 768 of 128 (6)
-    (1024, 4096, 1024, 64, 1),
-    (1024, 2048, 2048, 128, 1),
-    (167, 6144, 2048, 64, 2),     # 48 tiles: split-K in two
-    (100, 4096, 1024, 64, 4),     # 16 tiles: four
-    (167, 2048, 12288, 64, 1),    # no 256-token tile for 167 tokens
-    (16, 2048, 12288, 16, 1),     # at 64 tokens or fewer: wide outputs,
-    (16, 16384, 2048, 16, 8),     # long K (split 8),
-    (41, 1536, 4608, 48, 1),      # N >= 4096 above 32 tokens
-    (64, 2048, 4096, 64, 4),
+@pytest.mark.parametrize("m,k,n,bt,split,wgn", [
+    (256, 2048, 4096, 64, 1, 2),     # 128 tiles of 64 tokens x 128 rows: one wave
+    (256, 1536, 4608, 128, 1, 2),    # 144 tiles of 64 would take two waves, 72 of 128 one
+    (1024, 2048, 12288, 256, 1, 2),  # 384 tiles of 256 (3 waves) against 768 of 128 (6)
+    (1024, 4096, 1024, 64, 1, 2),
+    (1024, 2048, 2048, 128, 1, 2),
+    (167, 6144, 2048, 64, 2, 2),     # 48 tiles: split-K in two
+    (100, 4096, 1024, 64, 4, 2),     # 16 tiles: four
+    (167, 2048, 12288, 64, 1, 2),    # no 256-token tile for 167 tokens
+    (16, 2048, 12288, 16, 1, 2),     # at 32 tokens or fewer: wide outputs,
+    (16, 16384, 2048, 16, 8, 2),     # long K (split 8),
+    (41, 1536, 4608, 48, 1, 1),      # 33-64 tokens: every shape, 64-row tiles where they make one wave
+    (41, 6144, 1536, 48, 4, 1),      # 24 tiles: split 4
+    (50, 1024, 2560, 64, 1, 1),
+    (64, 2048, 4096, 64, 2, 1),      # 64 tiles: split 2
+    (50, 2048, 32768, 64, 1, 2),     # 512 tiles of 64 rows: two warpgroups
 ])
-def test_auto_register_a_tiles(rng, m, k, n, bt, split, heuristic_dispatch, tmp_path):
-    """INT4 runs kind 10 (the register-A wgmma) above 64 tokens and at wide outputs or long K below
-    (`auto_takes_ra`), with two consumer warpgroups, the token tile of the fewest efficiency-weighted
-    tile-waves (one tile that holds the batch at 64 tokens or fewer) and split-K where the tiles fill
-    at most half the machine (`wgmma_ra_auto`, docs/kernels.md, Dispatch); the grid (token tiles,
-    128-row tiles, split) shows the choice, and the output has the reference's bits."""
+def test_auto_register_a_tiles(rng, m, k, n, bt, split, wgn, heuristic_dispatch, tmp_path):
+    """INT4 runs kind 10 (the register-A wgmma) above 32 tokens and at wide outputs or long K below
+    (`auto_takes_ra`), with two consumer warpgroups (one at 33-64 tokens where its 64-row tiles make
+    one wave), the token tile of the fewest efficiency-weighted tile-waves (one tile that holds the
+    batch at 64 tokens or fewer) and split-K where the tiles fill at most half the machine
+    (`wgmma_ra_auto`, docs/kernels.md, Dispatch); the grid (token tiles, weight-row tiles, split)
+    shows the choice, and the output has the reference's bits."""
     import re
     if torch.cuda.get_device_properties(DEV).multi_processor_count != 132:
         pytest.skip("the expected tiles are those of a 132-SM device")
@@ -892,16 +896,17 @@ def test_auto_register_a_tiles(rng, m, k, n, bt, split, heuristic_dispatch, tmp_
     wg = [(nm, g) for nm, g in grids if "wgmma" in nm]
     assert len(wg) == 1, grids
     tmpl = re.search(r"wgmma_ra_kernel<(\d+), (\d+)[,>]", wg[0][0])
-    assert tmpl and (int(tmpl.group(1)), int(tmpl.group(2))) == (2, bt), wg
-    assert wg[0][1] == (-(-m // bt), -(-n // 128), split), wg
+    assert tmpl and (int(tmpl.group(1)), int(tmpl.group(2))) == (wgn, bt), wg
+    assert wg[0][1] == (-(-m // bt), -(-n // (64 * wgn)), split), wg
 
 
-@pytest.mark.parametrize("bits", [4, 8])
+@pytest.mark.parametrize("bits", [8])
 def test_auto_small_m_token_groups(rng, bits, heuristic_dispatch):
     """The automatic small-M choice at 33-48 tokens runs the 48-token groups (nt = 6 in the
     kernel's template arguments), above 48 the 64-token ones, and both give the reference's bits
-    (docs/kernels.md, Dispatch). N = 1536 keeps both token counts on the small-M kernel (INT8
-    with K >= 12 288: shorter INT8 rows go to wgmma from 33 tokens)."""
+    (docs/kernels.md, Dispatch). INT8 with N = 1536 and K >= 12 288 stays on the small-M kernel
+    (shorter INT8 rows go to wgmma from 33 tokens; INT4 from 33 tokens takes kind 10 on sm_90,
+    test_auto_register_a_tiles)."""
     import re
     k, n = (1536, 1536) if bits == 4 else (12288, 1536)
     op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
