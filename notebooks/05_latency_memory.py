@@ -147,7 +147,7 @@ bench_files = sorted(Path(f) for f in glob.glob(str(root / BENCH_GLOB)))
 docs = [(f, json.loads(f.read_text())) for f in bench_files]
 # the chart shows the newest complete run per (policy, device, size), the one with most arms on
 # its day, among runs of the protocol itself (all Dynamo guards, the engine forwards; the A/B
-# variants `--guards tensors` and `--stock-forwards` stay in the table only); the table lists every file
+# variants `--guards tensors|modules` and `--stock-forwards` stay in the table only); the table lists every file
 def protocol_run(doc):
     return doc.get("guards", "all") == "all" and doc.get("engine_forwards", True) is not False
 
