@@ -100,8 +100,8 @@ def launch_floor(log=print) -> dict:
     kind costs at batch 1, and with a policy's launch counts what its launches cost before a byte
     moves. Keys: "elementwise" (x + 1 on 64 bf16 values: the smallest kernel node), "bf16_linear"
     (cuBLAS, 16 tokens), "prologue" (1 token, beta 64, INT4), "w4a4_gemm" (automatic choice, 16
-    tokens, K 128, N 64), "w4a4_ra" (kind 10 with one consumer warpgroup and a 16-token tile: the
-    policies' kernel at 41-50 tokens) and "w4a4_linear" (prologue then GEMM, as a policy's site)."""
+    tokens, K 128, N 64), "w4a4_ra" (kind 10 with one consumer warpgroup, the policies' kernel at 41-50
+    tokens, at its 16-token tile) and "w4a4_linear" (prologue then GEMM, as a policy's site)."""
     from fq import kernels
     from fq.quant import pack_int4
     g = torch.Generator(device="cuda").manual_seed(7)

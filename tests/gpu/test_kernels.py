@@ -908,8 +908,8 @@ def test_auto_small_m_token_groups(rng, bits, heuristic_dispatch):
     (shorter INT8 rows go to wgmma from 33 tokens; INT4 from 33 tokens takes kind 10 on sm_90,
     test_auto_register_a_tiles)."""
     import re
-    k, n = (1536, 1536) if bits == 4 else (12288, 1536)
-    op = kernels.w4a4_linear if bits == 4 else kernels.w8a8_linear
+    k, n = 12288, 1536
+    op = kernels.w8a8_linear
     for m, nt in ((41, 6), (48, 6), (49, 8)):
         a, delta, w, wq, s, b = _gemm_inputs(rng, m, k, n, bits)
         y, names = _kernel_names(lambda: op(*(t.to(DEV) for t in (a, delta, wq, s, b)), out_dtype=torch.float32))
