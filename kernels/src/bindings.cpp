@@ -212,9 +212,9 @@ bool auto_takes_ra(int64_t M, int64_t N, int64_t K) {
 // tokens where the 64-row tiles make at most one wave (the H100 sweeps of 2026-12-22 at 41 and 50
 // tokens, sweep-m41/-m50-h100-2026-12-22.json: the fastest configuration at all eight INT4 shapes,
 // 5-25% before two warpgroups and 8-30% before the small-M kernel, with the split-K below); at 64
-// tokens or fewer one token tile of 16, 32, 48 or 64 that holds the batch; above, the token tile (64, 128 or 256, at most 63
-// token rows past the batch, as the sweeps time them) of the fewest tile-waves weighted by a
-// per-tile efficiency; split-K where the tiles fill at most half a wave and K >= 2048, the split
+// tokens or fewer one token tile of 16, 32, 48 or 64 that holds the batch; above, the token tile
+// (64, 128 or 256, at most 63 token rows past the batch, as the sweeps time them) of the fewest
+// tile-waves weighted by a per-tile efficiency; split-K where the tiles fill at most half a wave and K >= 2048, the split
 // min(SMs / tiles, 4, chunks / 2) (8 for K >= 16384 at 64 tokens or fewer). Fitted on the H200
 // sweep of 2026-12-21 (sweep-main-h200-2026-12-21.json, 22 shapes at 256 and 1024 tokens; checked
 // on sweep-m167/-m712 of the same day, 9 shapes): two warpgroups were the fastest kind-10 tile at

@@ -120,8 +120,8 @@ fi
 # 5. (PARTS with "guards", default) the policies' two arms again with Dynamo's guards filtered
 #    (GUARDS, default "modules": none on the modules, the same for every arm; "tensors": tensor guards
 #    only, which keeps the fq modules' buffers and drops the float weights' parameters), on
-#    GUARDS_POLICIES (default: POLICIES), in the order GUARDS_ARMS (default compiled_bf16,fq_w4a4): how much of each arm's host time per call is Dynamo's guard
-#    evaluation (docs/latency.md). It runs only on time the policies left (a second call on a warm
+#    GUARDS_POLICIES (default: POLICIES), in the order GUARDS_ARMS (default compiled_bf16,fq_w4a4):
+#    how much of each arm's host time per call is Dynamo's guard evaluation (docs/latency.md). It runs only on time the policies left (a second call on a warm
 #    machine: PARTS="guards" or PARTS="policy guards")
 if [[ "$parts" == *" guards "* && $(left) -ge 150 ]]; then
   OUT="$WORK/policy-guards" ARMS="${GUARDS_ARMS:-compiled_bf16,fq_w4a4}" BUDGET_S=$(( $(left) - 10 )) SHAPES=0 \
