@@ -214,8 +214,9 @@ bool auto_takes_ra(int64_t M, int64_t N, int64_t K) {
 // 5-25% before two warpgroups and 8-30% before the small-M kernel, with the split-K below); at 64
 // tokens or fewer one token tile of 16, 32, 48 or 64 that holds the batch; above, the token tile
 // (64, 128 or 256, at most 63 token rows past the batch, as the sweeps time them) of the fewest
-// tile-waves weighted by a per-tile efficiency; split-K where the tiles fill at most half a wave and K >= 2048, the split
-// min(SMs / tiles, 4, chunks / 2) (8 for K >= 16384 at 64 tokens or fewer). Fitted on the H200
+// tile-waves weighted by a per-tile efficiency; split-K where the tiles fill at most half a wave
+// and K >= 2048, the split min(SMs / tiles, 4, chunks / 2) (8 for K >= 16384 at 64 tokens or
+// fewer). Fitted on the H200
 // sweep of 2026-12-21 (sweep-main-h200-2026-12-21.json, 22 shapes at 256 and 1024 tokens; checked
 // on sweep-m167/-m712 of the same day, 9 shapes): two warpgroups were the fastest kind-10 tile at
 // every shape; above 64 tokens the rule's pick took 0.90x the time of the kind-3 choice below
