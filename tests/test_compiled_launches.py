@@ -37,7 +37,7 @@ def _merging_backend():
 
 
 def _gemm_launches(calls) -> dict:
-    return {k: v for k, v in calls.items() if k != "prologue"}
+    return {k: v for k, v in calls.items() if not isinstance(k, str)}  # not "prologue", "quant_linear"
 
 
 @pytest.mark.slow
@@ -128,7 +128,9 @@ def test_compiled_consumers_take_their_launch_plan(rng, stand_in_kernels, monkey
     x = torch.randn(2, 5, 128, generator=rng)
     eager = [_layer_forward(layer, x) for layer in layers]
     plans = [m._launch_plan for layer in layers for m in layer.values()]
-    assert all(p is not None for p in plans) and plans[0] == ("cpu", 128, 64, 4, 1.0, 4, 96, 0, 48, True)
+    # the gate/up site and the down site each have one GEMM: prologue and GEMM go to one quant_linear call
+    assert all(p is not None for p in plans) and plans[0] == ("cpu", 128, 64, 4, 1.0, 4, 96, 0, 48, True, True)
+    assert plans[2] == ("cpu", 48, 0, 8, 1.0, 8, 128, 0, 128, False, True)
     originals = {cls: cls._use_kernel for cls in (SitePrologue, WeightOnlyLinear)}
     for cls in (SitePrologue, WeightOnlyLinear):  # the generic path's kernel choice: never while compiling
         def use_kernel(self, x, _real=cls._use_kernel):
@@ -151,6 +153,7 @@ def test_compiled_consumers_take_their_launch_plan(rng, stand_in_kernels, monkey
     stand_in_kernels.clear()
     f(layers[0], x)
     assert stand_in_kernels["prologue"] == 2 and sum(_gemm_launches(stand_in_kernels).values()) == 3
+    assert stand_in_kernels["quant_linear"] == 2  # each site's prologue with its GEMM, merged across gate/up
     for cls, real in originals.items():
         monkeypatch.setattr(cls, "_use_kernel", real)
     for layer in layers:
@@ -232,3 +235,37 @@ def test_fq_weights_are_static_inputs_of_the_compiled_graphs(policy):
     plans and stacked GEMMs) is a module buffer Dynamo marks static, so no replay copies one."""
     bf16, fq = _non_static_inputs(policy, "compiled_bf16"), _non_static_inputs(policy, "fq_w4a4")
     assert len(bf16) == len(fq) > 0 and fq == bf16, (bf16, fq)
+
+
+def test_a_site_read_by_two_gemms_keeps_its_prologue_apart(rng, stand_in_kernels):
+    """One quant_linear call (prologue and GEMM in one launch) only where a site has one GEMM: two
+    consumers left unstacked share the site's codes, so their prologue runs once, on its own, and
+    each GEMM reads it; a lone consumer and a stacked site take the fused call, with the same bits."""
+    from fq.qlinear import QuantLinear, SitePrologue, fuse_site_gemms
+    from fq.transforms import BlockHadamard, Transform
+
+    def consumer(name, pro, n):
+        return QuantLinear(name, torch.randint(-7, 8, (n, 128), generator=rng, dtype=torch.int8),
+                           torch.rand(n, generator=rng) * 1e-2 + 1e-3, torch.randn(n, generator=rng), 4, pro)
+    pro = SitePrologue("two", Transform.fold_before(torch.rand(128, generator=rng) + 0.5, BlockHadamard(64)), 4,
+                       backend="kernel")
+    a, b = consumer("a", pro, 32), consumer("b", pro, 16)
+    x = torch.randn(3, 128, generator=rng)
+    stand_in_kernels.clear()
+    ya, yb = a(x), b(x)
+    assert a._launch_plan[-1] is False and b._launch_plan[-1] is False
+    assert stand_in_kernels["prologue"] == 1 and stand_in_kernels["quant_linear"] == 0
+    assert sum(_gemm_launches(stand_in_kernels).values()) == 2
+    torch.testing.assert_close(ya, a.reference(x).to(ya.dtype), rtol=0, atol=0)
+    stacked = torch.nn.ModuleDict({"a": a, "b": b})
+    assert fuse_site_gemms(stacked) == 1
+    stand_in_kernels.clear()
+    za, zb = a(x), b(x)
+    assert a._launch_plan[-1] is True and stand_in_kernels["quant_linear"] == 1  # b reads a's stacked output
+    assert torch.equal(za, ya) and torch.equal(zb, yb)
+    lone = SitePrologue("lone", Transform.identity(), 4, backend="kernel")
+    c = consumer("c", lone, 8)
+    stand_in_kernels.clear()
+    yc = c(x)
+    assert c._launch_plan[-1] is True and stand_in_kernels["quant_linear"] == 1
+    torch.testing.assert_close(yc, c.reference(x).to(yc.dtype), rtol=0, atol=0)

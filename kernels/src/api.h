@@ -78,6 +78,34 @@ size_t wgmma_tiles(int M, int N, WgmmaCfg c);
 cudaError_t launch_wgmma(const GemmArgs& g, int wbits, WgmmaCfg cfg, int* ws, int* ctr, cudaStream_t stream, bool pdl);
 bool wgmma_compiled();  // true when the binary holds sm_90a code
 
+// The register-A GEMM with the runtime prologue fused in (one launch instead of prologue + GEMM):
+// the GEMM's own CTAs quantize the bf16 rows x into g.a / g.delta before any CTA reads them. The
+// first `ctas` CTAs to start (tickets from sync[0]) each quantize the rows ticket, ticket + ctas,
+// ...; every CTA's producer streams its first weight stages meanwhile and loads activation tiles
+// once sync[1] counts all M rows; the last CTA to finish resets the three counters of `sync`
+// (zero between launches, so launches on one device must not overlap: one stream at a time, as
+// for the split-K tickets). ctas <= the SMs, so every quantizing CTA is resident eventually
+// however many CTAs wait. Same bits as launch_prologue then launch_wgmma.
+struct FusedPrologue {
+  const void* x;            // [M, K] bf16, row-major contiguous, 16-byte aligned
+  const float* inv_scale;   // [K] or nullptr
+  int8_t* codes;            // [M, K]: g.a
+  float* delta;             // [M]: g.delta
+  int beta, q;
+  float clip;
+  int use_clip;
+  float norm;
+  int* sync;                // 3 counters: tickets taken, rows published, CTAs finished
+  int ctas;                 // CTAs that quantize rows, 1 <= ctas <= min(grid, SMs)
+};
+constexpr int kFusedMaxTokens = 64;
+// Whether the fused form holds cfg's instance (kind 10, unsplit or split, wgn 1 or 2, <= 64 tokens
+// a tile) for rows of K channels (K % 32 == 0, K <= 64 channels per consumer thread).
+bool wgmma_fused_fits(WgmmaCfg cfg, int M, int K);
+size_t wgmma_grid_ctas(int M, int N, WgmmaCfg cfg);
+cudaError_t launch_wgmma_fused(const GemmArgs& g, const FusedPrologue& fp, WgmmaCfg cfg, int* ws, int* ctr,
+                               cudaStream_t stream, bool pdl);
+
 // Weight-only INT4 (W4A16): y = x (s_j q_j)^T + b with x bf16/fp16 [M, K], out like x.
 struct W4A16Args {
   const void* x;            // [M, K]

@@ -63,35 +63,35 @@ int out_code(at::ScalarType s) {
 }
 
 // ---------------------------------------------------------------------------------------------
-std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta,
-                                    int64_t bits, double clip_ratio) {
-  TORCH_CHECK(x_in.is_cuda() && x_in.dim() == 2, "fq::prologue: x must be a 2-D CUDA tensor [M, K]");
+// The checked inputs of a prologue (fq::prologue, and fq::quant_linear's first half): x contiguous,
+// inv_scale float32 on x's device, and the launch arguments but for codes and delta.
+struct PrologueIn {
+  Tensor x, inv;
+  fqk::PrologueArgs a{};
+};
+PrologueIn prologue_in(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta, int64_t bits,
+                       double clip_ratio, const char* name) {
+  TORCH_CHECK(x_in.is_cuda() && x_in.dim() == 2, name, ": x must be a 2-D CUDA tensor [M, K]");
   TORCH_CHECK(x_in.scalar_type() == at::kBFloat16 || x_in.scalar_type() == at::kHalf ||
                   x_in.scalar_type() == at::kFloat,
-              "fq::prologue: x must be bfloat16, float16 or float32, got ", x_in.scalar_type());
-  TORCH_CHECK(bits == 4 || bits == 8, "fq::prologue: bits must be 4 or 8, got ", bits);
-  TORCH_CHECK(clip_ratio > 0.0 && clip_ratio <= 1.0, "fq::prologue: clip ratio must lie in (0, 1], got ", clip_ratio);
+              name, ": x must be bfloat16, float16 or float32, got ", x_in.scalar_type());
+  TORCH_CHECK(bits == 4 || bits == 8, name, ": bits must be 4 or 8, got ", bits);
+  TORCH_CHECK(clip_ratio > 0.0 && clip_ratio <= 1.0, name, ": clip ratio must lie in (0, 1], got ", clip_ratio);
   const int64_t M = x_in.size(0), K = x_in.size(1);
   TORCH_CHECK(beta == 0 || (beta > 0 && (beta & (beta - 1)) == 0 && beta <= fqk::kMaxBeta),
-              "fq::prologue: beta must be 0 (no rotation) or a power of two <= ", fqk::kMaxBeta, ", got ", beta);
-  TORCH_CHECK(beta == 0 || K % beta == 0, "fq::prologue: beta=", beta, " does not divide K=", K);
-  TORCH_CHECK(K > 0 && K <= fqk::kPrologueMaxK, "fq::prologue: K must be in [1, ", fqk::kPrologueMaxK, "], got ", K);
-  c10::cuda::CUDAGuard guard(x_in.device());
-  const Tensor x = x_in.contiguous();
-  Tensor inv;
+              name, ": beta must be 0 (no rotation) or a power of two <= ", fqk::kMaxBeta, ", got ", beta);
+  TORCH_CHECK(beta == 0 || K % beta == 0, name, ": beta=", beta, " does not divide K=", K);
+  TORCH_CHECK(K > 0 && K <= fqk::kPrologueMaxK, name, ": K must be in [1, ", fqk::kPrologueMaxK, "], got ", K);
+  PrologueIn p;
+  p.x = x_in.contiguous();
   if (inv_scale.has_value() && inv_scale->defined()) {
-    inv = inv_scale->to(x.device(), at::kFloat).contiguous();
-    TORCH_CHECK(inv.numel() == K, "fq::prologue: inv_scale has ", inv.numel(), " entries, expected ", K);
+    p.inv = inv_scale->to(p.x.device(), at::kFloat).contiguous();
+    TORCH_CHECK(p.inv.numel() == K, name, ": inv_scale has ", p.inv.numel(), " entries, expected ", K);
   }
-  Tensor codes = at::empty({M, K}, x.options().dtype(at::kChar));
-  Tensor delta = at::empty({M}, x.options().dtype(at::kFloat));
-  if (M == 0) return {codes, delta};
-  fqk::PrologueArgs a{};
-  a.x = x.data_ptr();
-  a.x_dtype = x.scalar_type() == at::kBFloat16 ? fqk::IN_BF16 : (x.scalar_type() == at::kHalf ? fqk::IN_F16 : fqk::IN_F32);
-  a.inv_scale = inv.defined() ? inv.data_ptr<float>() : nullptr;
-  a.codes = codes.data_ptr<int8_t>();
-  a.delta = delta.data_ptr<float>();
+  fqk::PrologueArgs& a = p.a;
+  a.x = p.x.data_ptr();
+  a.x_dtype = p.x.scalar_type() == at::kBFloat16 ? fqk::IN_BF16 : (p.x.scalar_type() == at::kHalf ? fqk::IN_F16 : fqk::IN_F32);
+  a.inv_scale = p.inv.defined() ? p.inv.data_ptr<float>() : nullptr;
   a.M = static_cast<int>(M);
   a.K = static_cast<int>(K);
   a.beta = static_cast<int>(beta);
@@ -99,9 +99,22 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
   a.clip = static_cast<float>(clip_ratio);
   a.use_clip = clip_ratio != 1.0 ? 1 : 0;
   a.norm = beta > 0 ? static_cast<float>(std::pow(static_cast<double>(beta), -0.5)) : 1.0f;
-  a.vec_ok = (K % 8 == 0) && aligned(a.x, 16) && (a.inv_scale == nullptr || aligned(a.inv_scale, 16)) &&
-             aligned(a.codes, 8);
-  check_cuda(fqk::launch_prologue(a, at::cuda::getCurrentCUDAStream(), use_pdl(x)), "prologue launch");
+  a.vec_ok = (K % 8 == 0) && aligned(a.x, 16) && (a.inv_scale == nullptr || aligned(a.inv_scale, 16));
+  return p;
+}
+
+std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta,
+                                    int64_t bits, double clip_ratio) {
+  PrologueIn p = prologue_in(x_in, inv_scale, beta, bits, clip_ratio, "fq::prologue");
+  c10::cuda::CUDAGuard guard(x_in.device());
+  const int64_t M = p.a.M, K = p.a.K;
+  Tensor codes = at::empty({M, K}, p.x.options().dtype(at::kChar));
+  Tensor delta = at::empty({M}, p.x.options().dtype(at::kFloat));
+  if (M == 0) return {codes, delta};
+  p.a.codes = codes.data_ptr<int8_t>();
+  p.a.delta = delta.data_ptr<float>();
+  p.a.vec_ok = p.a.vec_ok && aligned(p.a.codes, 8);
+  check_cuda(fqk::launch_prologue(p.a, at::cuda::getCurrentCUDAStream(), use_pdl(p.x)), "prologue launch");
   return {codes, delta};
 }
 
@@ -398,8 +411,10 @@ bool tuned_config(const Tensor& t, int64_t bits, int64_t M, int64_t K, int64_t N
 }
 
 // Ticket counters of the split-K fix-up: one int per output tile, zero between launches (the
-// last CTA of a tile resets its counter). Allocated once per device, outside graph capture.
+// last CTA of a tile resets its counter), and after them the fused prologue's three counters
+// (fqk::FusedPrologue::sync, reset by its last CTA). Allocated once per device, outside graph capture.
 constexpr size_t kMaxTickets = 1 << 16;
+constexpr size_t kCounterWords = kMaxTickets + 32;
 int* ticket_counters(int dev) {
   static std::mutex mu;
   static int* ptr[64] = {};
@@ -417,7 +432,7 @@ int* ticket_counters(int dev) {
     return nullptr;
   }
   int* p = nullptr;
-  if (cudaMalloc(&p, kMaxTickets * sizeof(int)) != cudaSuccess || cudaMemset(p, 0, kMaxTickets * sizeof(int)) != cudaSuccess) {
+  if (cudaMalloc(&p, kCounterWords * sizeof(int)) != cudaSuccess || cudaMemset(p, 0, kCounterWords * sizeof(int)) != cudaSuccess) {
     cudaGetLastError();
     if (p) cudaFree(p);
     return nullptr;
@@ -452,15 +467,13 @@ void run_skinny(const Tensor& like, int M, int N, fqk::SkinnyCfg c, Launch&& lau
               [&](fqk::SkinnyCfg cc) { return fqk::skinny_workspace_words(M, N, cc); }, launch, name);
 }
 
-Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor& w_in, const Tensor& w_scale_in,
-                   const c10::optional<Tensor>& bias_in, c10::optional<at::ScalarType> out_dtype, int64_t wbits,
-                   int64_t kind, int64_t p0, int64_t p1, int64_t p2, int64_t p3) {
-  const char* name = wbits == 4 ? "fq::w4a4_linear" : "fq::w8a8_linear";
-  TORCH_CHECK(wbits == 4 || wbits == 8, "fq linear: wbits must be 4 or 8");
-  TORCH_CHECK(codes_in.is_cuda() && codes_in.dim() == 2 && codes_in.scalar_type() == at::kChar, name,
-              ": codes must be a 2-D int8 CUDA tensor [M, K]");
-  const int64_t M = codes_in.size(0), K = codes_in.size(1);
-  TORCH_CHECK(delta_in.numel() == M && delta_in.scalar_type() == at::kFloat, name, ": delta must be float32 [M]");
+// A GEMM's weight operands, checked against K and moved to the activations' device: the weight
+// codes contiguous (int4 packed [N, K/2] or int8 [N, K]), w_scale and bias (optional) float32 [N].
+struct GemmIn {
+  Tensor w, w_scale, bias;
+};
+GemmIn gemm_in(const Tensor& w_in, const Tensor& w_scale_in, const c10::optional<Tensor>& bias_in, at::Device dev,
+               int64_t wbits, int64_t K, const char* name) {
   TORCH_CHECK(w_in.dim() == 2, name, ": weight must be 2-D");
   const int64_t N = w_in.size(0);
   if (wbits == 4) {
@@ -470,17 +483,48 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     TORCH_CHECK(w_in.scalar_type() == at::kChar && w_in.size(1) == K, name, ": weight must be int8 [N, K]");
   }
   TORCH_CHECK(w_scale_in.numel() == N && w_scale_in.scalar_type() == at::kFloat, name, ": w_scale must be float32 [N]");
+  GemmIn op;
+  op.w = w_in.to(dev).contiguous();
+  op.w_scale = w_scale_in.to(dev).contiguous().reshape({N});
+  if (bias_in.has_value() && bias_in->defined()) {
+    op.bias = bias_in->to(dev, at::kFloat).contiguous().reshape({-1});
+    TORCH_CHECK(op.bias.numel() == N, name, ": bias has ", op.bias.numel(), " entries, expected ", N);
+  }
+  return op;
+}
+
+// A wgmma kind's configuration from a table row's or linear_cfg's parameters (0: the default):
+// kinds 10 / 11 start from the widest register-A tile (2 warpgroups x 64 rows, 128 tokens), the
+// others from the heuristic; an explicit tile runs unsplit unless p3 says.
+fqk::WgmmaCfg explicit_wgmma_cfg(int64_t kind, int64_t p0, int64_t p1, int64_t p2, int64_t p3, int64_t M, int64_t N,
+                                 int64_t Kp, int sms, int wbits) {
+  const bool ra = kind == 10 || kind == 11;
+  fqk::WgmmaCfg c = ra ? fqk::WgmmaCfg{1, 2, 128} : wgmma_auto(M, N, Kp, sms, wbits);
+  if (p0 > 0) c.wgm = static_cast<int>(p0);
+  if (p1 > 0) c.wgn = static_cast<int>(p1);
+  if (p2 > 0) c.bn = static_cast<int>(p2);
+  set_wgmma_kind(c, kind, p3);
+  return c;
+}
+
+Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor& w_in, const Tensor& w_scale_in,
+                   const c10::optional<Tensor>& bias_in, c10::optional<at::ScalarType> out_dtype, int64_t wbits,
+                   int64_t kind, int64_t p0, int64_t p1, int64_t p2, int64_t p3) {
+  const char* name = wbits == 4 ? "fq::w4a4_linear" : "fq::w8a8_linear";
+  TORCH_CHECK(wbits == 4 || wbits == 8, "fq linear: wbits must be 4 or 8");
+  TORCH_CHECK(codes_in.is_cuda() && codes_in.dim() == 2 && codes_in.scalar_type() == at::kChar, name,
+              ": codes must be a 2-D int8 CUDA tensor [M, K]");
+  const int64_t M = codes_in.size(0), K = codes_in.size(1);
+  TORCH_CHECK(delta_in.numel() == M && delta_in.scalar_type() == at::kFloat, name, ": delta must be float32 [M]");
   TORCH_CHECK(K > 0, name, ": K must be positive");
   c10::cuda::CUDAGuard guard(codes_in.device());
   Tensor codes = codes_in.contiguous();
-  Tensor w = w_in.to(codes.device()).contiguous();
+  GemmIn op = gemm_in(w_in, w_scale_in, bias_in, codes.device(), wbits, K, name);
+  Tensor w = op.w;
+  const int64_t N = w.size(0);
   const Tensor delta = delta_in.to(codes.device()).contiguous().reshape({M});
-  const Tensor w_scale = w_scale_in.to(codes.device()).contiguous().reshape({N});
-  Tensor bias;
-  if (bias_in.has_value() && bias_in->defined()) {
-    bias = bias_in->to(codes.device(), at::kFloat).contiguous().reshape({-1});
-    TORCH_CHECK(bias.numel() == N, name, ": bias has ", bias.numel(), " entries, expected ", N);
-  }
+  const Tensor& w_scale = op.w_scale;
+  const Tensor& bias = op.bias;
   const at::ScalarType odt = out_dtype.has_value() ? *out_dtype : at::kBFloat16;
   Tensor out = at::empty({M, N}, codes.options().dtype(odt));
   if (M == 0 || N == 0) return out;
@@ -548,13 +592,7 @@ Tensor linear_impl(const Tensor& codes_in, const Tensor& delta_in, const Tensor&
     TORCH_CHECK((kind != 10 && kind != 11) || wbits == 4, name, ": kind ", kind,
                 " (register-A wgmma) takes INT4 weights only");
     TORCH_CHECK(kind != 11 || p3 <= 1, name, ": kind 11 (the persistent register-A wgmma) takes no split (p3=", p3, ")");
-    // kinds 10 / 11 start from the widest tile (2 warpgroups x 64 rows, 128 tokens), the others from the heuristic
-    const bool ra = kind == 10 || kind == 11;
-    fqk::WgmmaCfg c = ra ? fqk::WgmmaCfg{1, 2, 128} : wgmma_auto(M, N, Kp, sms, wb);
-    if (p0 > 0) c.wgm = static_cast<int>(p0);
-    if (p1 > 0) c.wgn = static_cast<int>(p1);
-    if (p2 > 0) c.bn = static_cast<int>(p2);
-    set_wgmma_kind(c, kind, p3);  // an explicit tile runs unsplit unless p3 says
+    fqk::WgmmaCfg c = explicit_wgmma_cfg(kind, p0, p1, p2, p3, M, N, Kp, sms, wb);
     TORCH_CHECK(c.split <= (Kp + 127) / 128 && (c.split == 1 || c.cm == 1), name,
                 ": wgmma split-K takes at most one CTA per 128-channel chunk and no cluster (split=", c.split,
                 ", K=", Kp, ", kind=", kind, ")");
@@ -579,6 +617,106 @@ Tensor linear_cfg(const Tensor& codes, const Tensor& delta, const Tensor& w, con
                   const c10::optional<Tensor>& bias, int64_t wbits, int64_t kind, int64_t p0, int64_t p1, int64_t p2,
                   c10::optional<at::ScalarType> out_dtype, int64_t p3) {
   return linear_impl(codes, delta, w, w_scale, bias, out_dtype, wbits, kind, p0, p1, p2, p3);
+}
+
+// ---------------------------------------------------------------------------------------------
+// A site's prologue then its one W{bits}A{bits} GEMM (eq. quant, eq. integer): one launch where the
+// register-A kernel's fused form (fqk::launch_wgmma_fused) holds the configuration fq::w4a4_linear
+// would run (kind 10 by the dispatch table or the automatic choice; bf16 x, 1-64 tokens,
+// K % 32 == 0, at most 64 channels a consumer thread), else fq::prologue then the GEMM (two
+// launches). The same bits either way. fuse: 0 two launches; 1 fused where no quantizing CTA holds
+// more than kFusedRowsAuto rows (a CTA quantizes its rows one after another); 2 fused wherever the
+// instance fits (tests, and the benchmark's A/B).
+constexpr int64_t kFusedRowsAuto = 2;
+
+// The kind-10 configuration fq::w4a4_linear launches for (M, K, N), or false where it runs another kind.
+bool ra_choice(const Tensor& t, int64_t M, int64_t K, int64_t N, int sms, fqk::WgmmaCfg* out) {
+  TunedCfg tc{};
+  if (tuned_config(t, 4, M, K, N, &tc)) {
+    if (tc[0] != 10) return false;
+    *out = explicit_wgmma_cfg(10, tc[1], tc[2], tc[3], tc[4], M, N, K, sms, 4);
+    return true;
+  }
+  const AutoChoice a = auto_choice(M, N, K, 4, sms, true, false);
+  if (a.kind != 10) return false;
+  *out = a.wg;
+  return true;
+}
+
+// fq::quant_linear's plan for (M, K, N): the configuration in *c and the CTAs that quantize rows,
+// or 0 where it runs two launches (x_ok: bf16 rows in 16-byte pieces; the counters must exist).
+int64_t fused_plan(const Tensor& like, int64_t bits, int64_t M, int64_t K, int64_t N, int64_t fuse, bool x_ok,
+                   fqk::WgmmaCfg* c) {
+  const int sms = device_sms(like);
+  if (fuse <= 0 || bits != 4 || !x_ok || M <= 0 || N <= 0 || K % 32 != 0 || !wgmma_ok(like) ||
+      !ra_choice(like, M, K, N, sms, c) || !fqk::wgmma_fused_fits(*c, static_cast<int>(M), static_cast<int>(K)) ||
+      ticket_counters(like.get_device()) == nullptr)
+    return 0;
+  if (c->split > 1 && fqk::wgmma_tiles(M, N, *c) > kMaxTickets) c->split = 1;  // as run_split_k would
+  const int64_t ctas = std::min<int64_t>({static_cast<int64_t>(fqk::wgmma_grid_ctas(M, N, *c)), sms, M});
+  return fuse == 1 && (M + ctas - 1) / ctas > kFusedRowsAuto ? 0 : ctas;
+}
+
+Tensor quant_linear(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta, int64_t bits,
+                    double clip_ratio, const Tensor& w_in, const Tensor& w_scale_in, const c10::optional<Tensor>& bias_in,
+                    c10::optional<at::ScalarType> out_dtype, int64_t fuse) {
+  const char* name = "fq::quant_linear";
+  TORCH_CHECK(fuse >= 0 && fuse <= 2, name, ": fuse must be 0, 1 or 2, got ", fuse);
+  PrologueIn p = prologue_in(x_in, inv_scale, beta, bits, clip_ratio, name);
+  c10::cuda::CUDAGuard guard(x_in.device());
+  const int64_t M = p.a.M, K = p.a.K;
+  const GemmIn op = gemm_in(w_in, w_scale_in, bias_in, p.x.device(), bits, K, name);
+  const int64_t N = op.w.size(0);
+  fqk::WgmmaCfg c{1, 1, 64};
+  const int64_t ctas = fused_plan(p.x, bits, M, K, N, fuse, p.a.x_dtype == fqk::IN_BF16 && p.a.vec_ok, &c);
+  if (ctas == 0) {
+    const c10::optional<Tensor> inv = p.inv.defined() ? c10::optional<Tensor>(p.inv) : c10::nullopt;
+    const auto [codes, delta] = prologue(p.x, inv, beta, bits, clip_ratio);
+    return linear_impl(codes, delta, op.w, op.w_scale, op.bias, out_dtype, bits, 0, 0, 0, 0, 0);
+  }
+  Tensor w = aligned(op.w.data_ptr(), 16) ? op.w : op.w.clone();  // TMA reads 16-byte pieces
+  Tensor codes = at::empty({M, K}, p.x.options().dtype(at::kChar));
+  Tensor delta = at::empty({M}, p.x.options().dtype(at::kFloat));
+  const at::ScalarType odt = out_dtype.has_value() ? *out_dtype : at::kBFloat16;
+  Tensor out = at::empty({M, N}, p.x.options().dtype(odt));
+  fqk::GemmArgs g{};
+  g.a = codes.data_ptr<int8_t>();
+  g.delta = delta.data_ptr<float>();
+  g.w = w.data_ptr();
+  g.w_scale = op.w_scale.data_ptr<float>();
+  g.bias = op.bias.defined() ? op.bias.data_ptr<float>() : nullptr;
+  g.out = out.data_ptr();
+  g.out_dtype = out_code(odt);
+  g.M = static_cast<int>(M);
+  g.N = static_cast<int>(N);
+  g.K = static_cast<int>(K);
+  fqk::FusedPrologue fp{};
+  fp.x = p.a.x;
+  fp.inv_scale = p.a.inv_scale;
+  fp.codes = codes.data_ptr<int8_t>();
+  fp.delta = delta.data_ptr<float>();
+  fp.beta = p.a.beta;
+  fp.q = p.a.q;
+  fp.clip = p.a.clip;
+  fp.use_clip = p.a.use_clip;
+  fp.norm = p.a.norm;
+  fp.sync = ticket_counters(p.x.get_device()) + kMaxTickets;
+  fp.ctas = static_cast<int>(ctas);
+  const bool pdl = use_pdl(p.x);
+  auto stream = at::cuda::getCurrentCUDAStream();
+  run_split_k(codes, c, [&](fqk::WgmmaCfg cc) { return fqk::wgmma_tiles(g.M, g.N, cc); },
+              [&](fqk::WgmmaCfg cc) { return fqk::wgmma_workspace_words(g.M, g.N, cc); },
+              [&](fqk::WgmmaCfg cc, int* ws, int* ctr) { return fqk::launch_wgmma_fused(g, fp, cc, ws, ctr, stream, pdl); },
+              name);
+  return out;
+}
+
+// Whether fq::quant_linear would run (M, K, N) at `bits` as one fused launch on this tensor's device
+// (with `fuse` as there), for the benchmark's records and the tests.
+bool quant_linear_fuses(const Tensor& like, int64_t bits, int64_t M, int64_t K, int64_t N, int64_t fuse) {
+  TORCH_CHECK(like.is_cuda(), "fq::quant_linear_fuses: takes a CUDA tensor for the device");
+  fqk::WgmmaCfg c{1, 1, 64};
+  return fused_plan(like, bits, M, K, N, fuse, true, &c) > 0;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -688,6 +826,9 @@ TORCH_LIBRARY(fq, m) {
         "int p0, int p1, int p2, ScalarType? out_dtype=None, int p3=0) -> Tensor");
   m.def("w4a16_cfg(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias, int nt, int split, int wr=0, "
         "int lean=0) -> Tensor");
+  m.def("quant_linear(Tensor x, Tensor? inv_scale, int beta, int bits, float clip_ratio, Tensor w, Tensor w_scale, "
+        "Tensor? bias, ScalarType? out_dtype=None, int fuse=1) -> Tensor");
+  m.def("quant_linear_fuses(Tensor like, int bits, int M, int K, int N, int fuse=1) -> bool");
   m.def("build_info() -> str", &build_info);
   m.def("set_tuning(str device, int[] rows) -> int", &set_tuning);
   m.def("heuristic_config(int wbits, int M, int K, int N, int sms, bool wgmma, bool native_s4=False) -> int[]",
@@ -700,5 +841,7 @@ TORCH_LIBRARY_IMPL(fq, CUDA, m) {
   m.impl("w8a8_linear", &w8a8_linear);
   m.impl("w4a16_linear", &w4a16_linear);
   m.impl("linear_cfg", &linear_cfg);
+  m.impl("quant_linear", &quant_linear);
+  m.impl("quant_linear_fuses", &quant_linear_fuses);
   m.impl("w4a16_cfg", &w4a16_cfg);
 }

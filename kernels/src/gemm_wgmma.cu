@@ -34,6 +34,7 @@
 
 #include "api.h"
 #include "common.cuh"
+#include "prologue_math.cuh"
 #include "wgmma_s8.cuh"
 
 // The helpers below are only referenced by the sm_90a kernel body.
@@ -115,6 +116,21 @@ template <int R>
 FQ_DEV void setmaxnreg_dec() {
   asm volatile("setmaxnreg.dec.sync.aligned.u32 %0;\n" ::"n"(R));
 }
+
+// Cross-CTA hand-off of the fused prologue (FusedPrologue, api.h): a counter read with acquire
+// semantics at GPU scope, waited on (a trap after about 2^26 reads, some seconds, instead of a
+// hang should a count never arrive), and the proxy fence between the quantizing CTAs' generic
+// stores of the codes and the other CTAs' TMA (async proxy) reads of them.
+FQ_DEV int ld_acquire_gpu(const int* p) {
+  int v;
+  asm volatile("ld.acquire.gpu.global.b32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
+  return v;
+}
+FQ_DEV void wait_count(const int* p, int target) {
+  for (uint32_t n = 0; ld_acquire_gpu(p) < target;)
+    if (++n == (1u << 26)) __trap();
+}
+FQ_DEV void fence_proxy_async_global() { asm volatile("fence.proxy.async.global;\n" ::: "memory"); }
 
 // K-major operand tile of 128-byte rows, 128-byte swizzle, 8-row groups 1024 bytes apart.
 FQ_DEV uint64_t desc_sw128(uint32_t saddr) {
@@ -547,6 +563,7 @@ cudaError_t launch_tiles(const GemmArgs& g, WgmmaCfg c, int* ws, int* ctr, cudaS
 template <int WGN, int BT, bool P = false>
 struct RaTr {
   static_assert(WGN >= 1 && WGN <= 3, "consumer warpgroups along the weight rows");
+  static constexpr int FUSED_SEG = 8;  // fused prologue: 8-channel segments a consumer thread, K <= 64 CTH
   static_assert(!P || WGN == 2, "the persistent tiles have two consumer warpgroups");
   static_assert(WGN < 3 || BT <= 128, "three consumers: their accumulators must fit 152 registers a thread");
   static_assert(BT == 16 || BT == 32 || BT == 48 || BT == 64 || BT == 128 || BT == 256, "tokens per CTA");
@@ -597,15 +614,60 @@ FQ_DEV void ra_fragment(uint4 v0, uint4 v1, int t, uint32_t (&a)[4]) {
   unpack8_x16(x1, a[1], a[3]);
 }
 
-template <int WGN, int BT, bool P>
+// The fused prologue's quantizing part (FusedPrologue, api.h), run by the CTH consumer threads
+// of a CTA before their main loop: take a ticket; a ticket below fp.ctas quantizes the rows
+// ticket, ticket + ctas, ... with the prologue kernel's arithmetic (prologue_math.cuh), each row
+// held in registers, SEG segments a thread; then the rows are published on fp.sync[1].
+template <int CTH, int SEG>
+FQ_DEV void fused_quantize_rows(const FusedPrologue& fp, int M, int K, int ct, int& s_ticket, float (&red)[2][32]) {
+  const int lane = ct & 31;
+  if (ct == 0) {
+    pdl_wait();  // the previous launch's counters are reset and its writes visible
+    s_ticket = atomicAdd(fp.sync, 1);
+  }
+  named_bar_sync(1, CTH);
+  const int ticket = s_ticket;
+  if (ticket >= fp.ctas) return;
+  pdl_wait();  // x may be written by the previous kernel in the stream
+  const __nv_bfloat16* x = static_cast<const __nv_bfloat16*>(fp.x);
+  int rows = 0;
+  for (int row = ticket; row < M; row += fp.ctas, ++rows) {
+    float v[SEG][8];
+    pro_load<__nv_bfloat16, SEG>(x + static_cast<size_t>(row) * K, fp.inv_scale, K, 1, ct, CTH, v);
+    float amax = pro_rotate_amax<SEG>(v, fp.beta, fp.norm, lane);
+#pragma unroll
+    for (int o = 16; o > 0; o >>= 1) amax = fmaxf(amax, __shfl_xor_sync(0xffffffffu, amax, o));
+    float* r = red[rows & 1];  // two buffers: a warp may start the next row while others read this one
+    if (lane == 0) r[ct >> 5] = amax;
+    named_bar_sync(1, CTH);
+    float a = 0.f;
+#pragma unroll
+    for (int w = 0; w < CTH / 32; ++w) a = fmaxf(a, r[w]);
+    const float d = pro_delta(a, fp.q, fp.clip, fp.use_clip);
+    if (ct == 0) fp.delta[row] = d;
+    pro_store_codes<SEG>(v, d, fp.q, fp.clip, fp.use_clip, fp.codes + static_cast<size_t>(row) * K, K, 1, ct, CTH);
+  }
+  // publish: every thread's codes (and delta) visible at GPU scope and to the other CTAs' TMA reads
+  fence_proxy_async_global();
+  __threadfence();
+  named_bar_sync(1, CTH);
+  if (ct == 0) atomicAdd(fp.sync + 1, rows);
+}
+
+// F: the fused prologue (FusedPrologue, api.h; not with P): the consumers quantize rows first,
+// the producer's activation copies wait for all M rows, and the epilogue reads delta through L2.
+template <int WGN, int BT, bool P, bool F = false>
 __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     wgmma_ra_kernel(GemmArgs g, const __grid_constant__ CUtensorMap tmA, const __grid_constant__ CUtensorMap tmW,
-                    int split, int* __restrict__ ws, int* __restrict__ ctr) {
+                    int split, int* __restrict__ ws, int* __restrict__ ctr, const FusedPrologue fp) {
 #if defined(__CUDA_ARCH__) && defined(__CUDA_ARCH_FEAT_SM90_ALL)
   using C = RaTr<WGN, BT, P>;
+  static_assert(!F || (!P && BT <= kFusedMaxTokens), "the fused prologue: unsplit tiles of at most 64 tokens");
   constexpr int STAGES = C::STAGES;
   extern __shared__ uint8_t smem_raw[];
   __shared__ int s_last;
+  __shared__ int s_ticket;
+  __shared__ float s_red[F ? 2 : 1][32];
   const uint32_t base = (smem_u32(smem_raw) + 1023u) & ~1023u;
   // ring, then (P) the epilogue's own staging, then full[s] at +8s, empty[s] at +8(STAGES+s)
   const uint32_t bar_base = base + STAGES * C::STAGE + C::EPI_OWN;
@@ -652,6 +714,10 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
             tma_load_2d(base + s * C::STAGE + C::ACT_BYTES, &tmW, (c0 + s) * 64, n0, bar_base + 8 * s);
           }
           pdl_wait();
+          if constexpr (F) {  // the codes come from this launch's quantizing CTAs
+            wait_count(fp.sync + 1, M);
+            fence_proxy_async_global();
+          }
           for (int f = 0; f < n_first; ++f) tma_load_2d(base + f * C::STAGE, &tmA, (c0 + f) * 128, m0, bar_base + 8 * f);
           it = n_first;
         }
@@ -682,6 +748,7 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
     // pipeline drain: at a few tokens (wgmma n <= 64, a short instruction) two stages a batch
     // halve those drains; the other consumer warpgroup (wgn = 2) keeps the tensor cores busy
     // while this one converts.
+    if constexpr (F) fused_quantize_rows<C::CTH, C::FUSED_SEG>(fp, M, K, tid - 128, s_ticket, s_red);
     constexpr int SB = C::SB;
     uint4 raw[SB][2][4];
     int gb = 0;  // the current tile's first stage in the count over all tiles (its stage s: ring slot (gb + s) % STAGES)
@@ -731,6 +798,17 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
         if (s < KC) batch(std::integral_constant<int, 1>{}, s);  // an odd chunk count: one stage left
       }
       fence_operand(acc);
+      if constexpr (F) {
+        // every row's delta visible to this thread; then this CTA is done with the counters, and
+        // the last CTA of the launch to get here resets them (all others have passed every wait)
+        wait_count(fp.sync + 1, M);
+        named_bar_sync(1, C::CTH);
+        if (tid == 128 && atomicAdd(fp.sync + 2, 1) == static_cast<int>(gridDim.x * gridDim.y * gridDim.z) - 1) {
+          atomicExch(fp.sync, 0);
+          atomicExch(fp.sync + 1, 0);
+          atomicExch(fp.sync + 2, 0);
+        }
+      }
       // split-K: the last CTA of the tile holds the whole sums and runs the epilogue (P: no split)
       if (split > 1 && !split_k_reduce<C::ACC, C::CTH>(acc, ws, ctr, split, rank, tid - 128, s_last)) return;
       if (t == tile0) pdl_wait();  // delta comes from the preceding kernel (already complete: the producer waited)
@@ -760,7 +838,8 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
           for (int e = 0; e < 2; ++e) {
             const int tt = 8 * jj + 2 * t4 + e;  // the token's place in this piece
             const int tok = m0 + 8 * j + 2 * t4 + e;
-            const float d = (tok < M) ? g.delta[tok] : 0.f;  // tokens past M are never stored
+            // tokens past M are never stored; F: delta was written during this launch (L2, not the read-only path)
+            const float d = (tok < M) ? (F ? __ldcg(g.delta + tok) : g.delta[tok]) : 0.f;
             const uint32_t at = stg + static_cast<uint32_t>(tt * C::EPI_LD + r) * 4u;
             sts32(at, epi_int(acc[4 * j + e] >> 4, d, s0, b0, has_bias));
             sts32(at + 32u, epi_int(acc[4 * j + 2 + e] >> 4, d, s1, b1, has_bias));
@@ -779,6 +858,7 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
   (void)split;
   (void)ws;
   (void)ctr;
+  (void)fp;
   __trap();
 #endif
 }
@@ -792,10 +872,11 @@ int current_sms() {
   return sms[dev];
 }
 
-template <int WGN, int BT, bool P>
-cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStream_t stream, bool pdl) {
+template <int WGN, int BT, bool P, bool F = false>
+cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStream_t stream, bool pdl,
+                        const FusedPrologue& fp = FusedPrologue{}) {
   using C = RaTr<WGN, BT, P>;
-  auto kern = wgmma_ra_kernel<WGN, BT, P>;
+  auto kern = wgmma_ra_kernel<WGN, BT, P, F>;
   cudaError_t e = set_smem_once(reinterpret_cast<const void*>(kern), C::SMEM);
   if (e != cudaSuccess) return e;
   CUtensorMap tmA, tmW;
@@ -810,8 +891,27 @@ cudaError_t launch_ra_t(const GemmArgs& g, int split, int* ws, int* ctr, cudaStr
     if (split != 1 || sms <= 0) return cudaErrorInvalidValue;
     grid = dim3(static_cast<unsigned>(mt * nt < sms ? mt * nt : sms), 1, 1);
   }
+  if constexpr (F) {
+    if (fp.ctas < 1 || static_cast<unsigned>(fp.ctas) > grid.x * grid.y * grid.z || fp.ctas > current_sms())
+      return cudaErrorInvalidValue;
+  }
   const cudaLaunchConfig_t cfg = launch_config(grid, dim3(C::NTH, 1, 1), C::SMEM, stream, pdl, attr);
-  return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW, split, ws, ctr);
+  return cudaLaunchKernelEx(&cfg, kern, g, tmA, tmW, split, ws, ctr, fp);
+}
+
+// The fused-prologue instances (F): one or two consumer warpgroups, 16 / 32 / 48 / 64 tokens a tile.
+template <typename F>
+bool visit_ra_fused_tile(WgmmaCfg c, F&& f) {
+  if (c.wgm != 1 || c.cm != 1 || c.persist || c.unpackers || !c.ra || c.wgn < 1 || c.wgn > 2) return false;
+  using I = std::integral_constant<int, 1>;
+  using II = std::integral_constant<int, 2>;
+  switch (c.bn) {
+    case 16: return c.wgn == 1 ? (f(I{}, std::integral_constant<int, 16>{}), true) : (f(II{}, std::integral_constant<int, 16>{}), true);
+    case 32: return c.wgn == 1 ? (f(I{}, std::integral_constant<int, 32>{}), true) : (f(II{}, std::integral_constant<int, 32>{}), true);
+    case 48: return c.wgn == 1 ? (f(I{}, std::integral_constant<int, 48>{}), true) : (f(II{}, std::integral_constant<int, 48>{}), true);
+    case 64: return c.wgn == 1 ? (f(I{}, std::integral_constant<int, 64>{}), true) : (f(II{}, std::integral_constant<int, 64>{}), true);
+    default: return false;
+  }
 }
 
 // The persistent register-A instances (kind 11): two consumer warpgroups, 64 / 128 / 256 tokens a tile.
@@ -853,6 +953,27 @@ bool wgmma_has_instance(WgmmaCfg c) {
   if (c.split < 1) return false;
   if (c.persist) return c.ra && visit_ra_persistent_tile(c, [](auto, auto) {});
   return c.ra ? visit_ra_tile(c, [](auto, auto) {}) : visit_tile(c, [](auto) {});
+}
+
+bool wgmma_fused_fits(WgmmaCfg c, int M, int K) {
+  if (M < 1 || M > kFusedMaxTokens || K <= 0 || K % 32 != 0 || c.split < 1 || c.split > (K + 127) / 128) return false;
+  if (K > 64 * 128 * c.wgn) return false;  // RaTr::FUSED_SEG segments of 8 channels a consumer thread
+  return visit_ra_fused_tile(c, [](auto, auto) {});
+}
+
+size_t wgmma_grid_ctas(int M, int N, WgmmaCfg c) { return wgmma_tiles(M, N, c) * c.split; }
+
+cudaError_t launch_wgmma_fused(const GemmArgs& g, const FusedPrologue& fp, WgmmaCfg cfg, int* ws, int* ctr,
+                               cudaStream_t stream, bool pdl) {
+  if (g.M == 0 || g.N == 0) return cudaSuccess;
+  if (!wgmma_fused_fits(cfg, g.M, g.K)) return cudaErrorInvalidValue;
+  if (cfg.split > 1 && (ws == nullptr || ctr == nullptr)) return cudaErrorInvalidValue;
+  if (fp.sync == nullptr || fp.x == nullptr || fp.codes != g.a || fp.delta != g.delta) return cudaErrorInvalidValue;
+  cudaError_t r = cudaErrorInvalidValue;
+  visit_ra_fused_tile(cfg, [&](auto wgn, auto bt) {
+    r = launch_ra_t<decltype(wgn)::value, decltype(bt)::value, false, true>(g, cfg.split, ws, ctr, stream, pdl, fp);
+  });
+  return r;
 }
 
 bool wgmma_compiled() {
