@@ -117,18 +117,23 @@ FQ_DEV void setmaxnreg_dec() {
   asm volatile("setmaxnreg.dec.sync.aligned.u32 %0;\n" ::"n"(R));
 }
 
-// Cross-CTA hand-off of the fused prologue (FusedPrologue, api.h): a counter read with acquire
-// semantics at GPU scope, waited on (a trap after about 2^26 reads, some seconds, instead of a
-// hang should a count never arrive), and the proxy fence between the quantizing CTAs' generic
-// stores of the codes and the other CTAs' TMA (async proxy) reads of them.
-FQ_DEV int ld_acquire_gpu(const int* p) {
+// Cross-CTA hand-off of the fused prologue (FusedPrologue, api.h): a counter polled with relaxed
+// GPU-scope loads and a short sleep between them, then one acquire fence (an acquire load in the
+// loop would also invalidate the SM's L1 at every poll, under the quantizing warps' loads of x);
+// a trap after about 2^24 polls (seconds) instead of a hang should a count never arrive. And the
+// proxy fence between the quantizing CTAs' generic stores of the codes and the other CTAs' TMA
+// (async proxy) reads of them.
+FQ_DEV int ld_relaxed_gpu(const int* p) {
   int v;
-  asm volatile("ld.acquire.gpu.global.b32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
+  asm volatile("ld.relaxed.gpu.global.b32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
   return v;
 }
 FQ_DEV void wait_count(const int* p, int target) {
-  for (uint32_t n = 0; ld_acquire_gpu(p) < target;)
-    if (++n == (1u << 26)) __trap();
+  for (uint32_t n = 0; ld_relaxed_gpu(p) < target;) {
+    __nanosleep(32);
+    if (++n == (1u << 24)) __trap();
+  }
+  asm volatile("fence.acq_rel.gpu;\n" ::: "memory");
 }
 FQ_DEV void fence_proxy_async_global() { asm volatile("fence.proxy.async.global;\n" ::: "memory"); }
 
@@ -630,11 +635,12 @@ FQ_DEV void fused_quantize_rows(const FusedPrologue& fp, int M, int K, int ct, i
   if (ticket >= fp.ctas) return;
   pdl_wait();  // x may be written by the previous kernel in the stream
   const __nv_bfloat16* x = static_cast<const __nv_bfloat16*>(fp.x);
+  const int live = pro_live_segments(K, ct, CTH, SEG);
   int rows = 0;
   for (int row = ticket; row < M; row += fp.ctas, ++rows) {
     float v[SEG][8];
-    pro_load<__nv_bfloat16, SEG>(x + static_cast<size_t>(row) * K, fp.inv_scale, K, 1, ct, CTH, v);
-    float amax = pro_rotate_amax<SEG>(v, fp.beta, fp.norm, lane);
+    pro_load<__nv_bfloat16, SEG>(x + static_cast<size_t>(row) * K, fp.inv_scale, K, 1, ct, CTH, live, v);
+    float amax = pro_rotate_amax<SEG>(v, fp.beta, fp.norm, lane, live);
 #pragma unroll
     for (int o = 16; o > 0; o >>= 1) amax = fmaxf(amax, __shfl_xor_sync(0xffffffffu, amax, o));
     float* r = red[rows & 1];  // two buffers: a warp may start the next row while others read this one
@@ -645,13 +651,17 @@ FQ_DEV void fused_quantize_rows(const FusedPrologue& fp, int M, int K, int ct, i
     for (int w = 0; w < CTH / 32; ++w) a = fmaxf(a, r[w]);
     const float d = pro_delta(a, fp.q, fp.clip, fp.use_clip);
     if (ct == 0) fp.delta[row] = d;
-    pro_store_codes<SEG>(v, d, fp.q, fp.clip, fp.use_clip, fp.codes + static_cast<size_t>(row) * K, K, 1, ct, CTH);
+    pro_store_codes<SEG>(v, d, fp.q, fp.clip, fp.use_clip, fp.codes + static_cast<size_t>(row) * K, K, 1, ct, CTH, live);
   }
-  // publish: every thread's codes (and delta) visible at GPU scope and to the other CTAs' TMA reads
+  // publish: every thread's codes ordered before the other CTAs' TMA (async proxy) reads; the
+  // barrier, then one thread's GPU-scope fence and count make them (and delta) visible, as a grid
+  // barrier does
   fence_proxy_async_global();
-  __threadfence();
   named_bar_sync(1, CTH);
-  if (ct == 0) atomicAdd(fp.sync + 1, rows);
+  if (ct == 0) {
+    __threadfence();
+    atomicAdd(fp.sync + 1, rows);
+  }
 }
 
 // F: the fused prologue (FusedPrologue, api.h; not with P): the consumers quantize rows first,
@@ -799,9 +809,10 @@ __global__ void __launch_bounds__(128 * (WGN + 1), 1)
       }
       fence_operand(acc);
       if constexpr (F) {
-        // every row's delta visible to this thread; then this CTA is done with the counters, and
-        // the last CTA of the launch to get here resets them (all others have passed every wait)
-        wait_count(fp.sync + 1, M);
+        // every row published (one thread waits; the barrier orders the others after it); then this
+        // CTA is done with the counters, and the last CTA of the launch to get here resets them (all
+        // others have passed every wait: their producers waited before the copies their consumers read)
+        if (tid == 128) wait_count(fp.sync + 1, M);
         named_bar_sync(1, C::CTH);
         if (tid == 128 && atomicAdd(fp.sync + 2, 1) == static_cast<int>(gridDim.x * gridDim.y * gridDim.z) - 1) {
           atomicExch(fp.sync, 0);

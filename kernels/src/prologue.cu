@@ -22,8 +22,9 @@ __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, 
   const int lane = tid & 31;
   const int NTH = blockDim.x;
   float v[SEG][8];
-  pro_load<T, SEG>(x + static_cast<size_t>(row) * K, inv_scale, K, vec_ok, tid, NTH, v);
-  float amax = pro_rotate_amax<SEG>(v, beta, norm, lane);
+  const int live = pro_live_segments(K, tid, NTH, SEG);
+  pro_load<T, SEG>(x + static_cast<size_t>(row) * K, inv_scale, K, vec_ok, tid, NTH, live, v);
+  float amax = pro_rotate_amax<SEG>(v, beta, norm, lane, live);
 #pragma unroll
   for (int o = 16; o > 0; o >>= 1) amax = fmaxf(amax, __shfl_xor_sync(0xffffffffu, amax, o));
   if (lane == 0) red[tid >> 5] = amax;
@@ -37,7 +38,7 @@ __global__ void __launch_bounds__(512) prologue_kernel(const T* __restrict__ x, 
   __syncthreads();
   const float d = pro_delta(red[0], q, clip, use_clip);
   if (tid == 0) delta[row] = d;
-  pro_store_codes<SEG>(v, d, q, clip, use_clip, codes + static_cast<size_t>(row) * K, K, vec_ok, tid, NTH);
+  pro_store_codes<SEG>(v, d, q, clip, use_clip, codes + static_cast<size_t>(row) * K, K, vec_ok, tid, NTH, live);
 }
 
 template <typename T, int SEG>

@@ -78,14 +78,26 @@ FQ_DEV uint32_t code_byte_bits(float x, float qf) {
   return __float_as_uint(__fadd_rn(fminf(fmaxf(x, -qf), qf), 12582912.0f));
 }
 
+// How many of a thread's SEG segments (tid, tid + NTH, ... of 8 channels) hold channels of the row
+// for some lane of its warp: the same for the whole warp (the shuffle stages need every lane), and
+// the segments after them (all lanes past K) are left out of every step below, which would only
+// have carried zeros through them.
+FQ_DEV int pro_live_segments(int K, int tid, int NTH, int SEG) {
+  const int segs = (K + 7) / 8, w0 = tid & ~31;
+  return segs <= w0 ? 0 : min(SEG, (segs - w0 + NTH - 1) / NTH);
+}
+
 // u = x * inv_s for this thread's SEG segments of the row xr (zeros past K).
 template <typename T, int SEG>
 FQ_DEV void pro_load(const T* __restrict__ xr, const float* __restrict__ inv_scale, int K, int vec_ok, int tid,
-                     int NTH, float (&v)[SEG][8]) {
+                     int NTH, int live, float (&v)[SEG][8]) {
 #pragma unroll
   for (int s = 0; s < SEG; ++s) {
     const int c0 = (tid + s * NTH) * 8;
-    if (vec_ok && c0 + 8 <= K) {
+    if (s >= live) {
+#pragma unroll
+      for (int i = 0; i < 8; ++i) v[s][i] = 0.f;
+    } else if (vec_ok && c0 + 8 <= K) {
       load8<T>(xr + c0, v[s]);
       if (inv_scale != nullptr) {
         float sc[8];
@@ -108,9 +120,9 @@ FQ_DEV void pro_load(const T* __restrict__ xr, const float* __restrict__ inv_sca
   }
 }
 
-// z = R u in place (beta > 0), and the absmax of this thread's values (exact).
+// z = R u in place (beta > 0), and the absmax of this thread's values (exact); live segments only.
 template <int SEG>
-FQ_DEV float pro_rotate_amax(float (&v)[SEG][8], int beta, float norm, int lane) {
+FQ_DEV float pro_rotate_amax(float (&v)[SEG][8], int beta, float norm, int lane, int live) {
   if (beta > 0) {
     // Butterfly stages h = 1, 2, 4 inside the thread.
 #pragma unroll
@@ -118,13 +130,14 @@ FQ_DEV float pro_rotate_amax(float (&v)[SEG][8], int beta, float norm, int lane)
       if (h < beta) {
 #pragma unroll
         for (int s = 0; s < SEG; ++s)
+          if (s < live)
 #pragma unroll
-          for (int i = 0; i < 8; ++i)
-            if ((i & h) == 0) {
-              const float a = v[s][i], b = v[s][i + h];
-              v[s][i] = __fadd_rn(a, b);
-              v[s][i + h] = __fsub_rn(a, b);
-            }
+            for (int i = 0; i < 8; ++i)
+              if ((i & h) == 0) {
+                const float a = v[s][i], b = v[s][i + h];
+                v[s][i] = __fadd_rn(a, b);
+                v[s][i + h] = __fsub_rn(a, b);
+              }
       }
     }
     // Stages h = 8 .. beta/2 across lanes: lane ^ (h/8) holds the partner segment.
@@ -136,23 +149,26 @@ FQ_DEV float pro_rotate_amax(float (&v)[SEG][8], int beta, float norm, int lane)
         const float sgn = (lane & m) ? -1.f : 1.f;
 #pragma unroll
         for (int s = 0; s < SEG; ++s)
+          if (s < live)
 #pragma unroll
-          for (int i = 0; i < 8; ++i) {
-            const float p = __shfl_xor_sync(0xffffffffu, v[s][i], m);
-            v[s][i] = __fmaf_rn(sgn, v[s][i], p);
-          }
+            for (int i = 0; i < 8; ++i) {
+              const float p = __shfl_xor_sync(0xffffffffu, v[s][i], m);
+              v[s][i] = __fmaf_rn(sgn, v[s][i], p);
+            }
       }
     }
 #pragma unroll
     for (int s = 0; s < SEG; ++s)
+      if (s < live)
 #pragma unroll
-      for (int i = 0; i < 8; ++i) v[s][i] = __fmul_rn(v[s][i], norm);
+        for (int i = 0; i < 8; ++i) v[s][i] = __fmul_rn(v[s][i], norm);
   }
   float amax = 0.f;
 #pragma unroll
   for (int s = 0; s < SEG; ++s)
+    if (s < live)
 #pragma unroll
-    for (int i = 0; i < 8; ++i) amax = fmaxf(amax, fabsf(v[s][i]));
+      for (int i = 0; i < 8; ++i) amax = fmaxf(amax, fabsf(v[s][i]));
   return amax;
 }
 
@@ -162,10 +178,10 @@ FQ_DEV float pro_delta(float amax, int q, float clip, int use_clip) {
   return __fdiv_rn(ar, static_cast<float>(q));
 }
 
-// codes = clamp(rint(z / d), -q, q) of this thread's segments, stored to the row cr.
+// codes = clamp(rint(z / d), -q, q) of this thread's live segments, stored to the row cr.
 template <int SEG>
 FQ_DEV void pro_store_codes(const float (&v)[SEG][8], float d, int q, float clip, int use_clip, int8_t* __restrict__ cr,
-                            int K, int vec_ok, int tid, int NTH) {
+                            int K, int vec_ok, int tid, int NTH, int live) {
   // The row's quotients from one reciprocal where that is exact (div_by_row_delta), by IEEE
   // division otherwise (tiny or huge rows; d = 0 gives zero codes, the zero-token rule).
   const bool fast = d >= 0x1p-90f && d <= 0x1p90f && (!use_clip || clip >= 0x1p-60f);
@@ -174,6 +190,7 @@ FQ_DEV void pro_store_codes(const float (&v)[SEG][8], float d, int q, float clip
   const float qf = static_cast<float>(q);
 #pragma unroll
   for (int s = 0; s < SEG; ++s) {
+    if (s >= live) break;  // warp-uniform: no lane of the warp has channels there
     const int c0 = (tid + s * NTH) * 8;
     uint32_t packed[2];
     if (fast) {

@@ -30,6 +30,16 @@ def case(label, M, K, N, bits, kind=0, p=(0, 0, 0), split=0):
     torch.cuda.synchronize()
 
 
+def fused(label, M, K, N, fuse):
+    """fq::quant_linear of one site (prologue and W4A4 GEMM): fuse 2, one launch; fuse 0, two."""
+    print(f"fused {label}: M={M} K={K} N={N} fuse={fuse} "
+          f"(one launch: {kernels.quant_linear_fuses(dev, 4, M, K, N, fuse)})", flush=True)
+    x = torch.randn(M, K, device=dev, dtype=torch.bfloat16)
+    w = pack_int4(torch.randint(-7, 8, (N, K), device=dev, dtype=torch.int8))
+    torch.ops.fq.quant_linear(x, None, 64, 4, 1.0, w, torch.rand(N, device=dev), None, None, fuse)
+    torch.cuda.synchronize()
+
+
 def cublas(label, M, K, N):
     """cuBLAS BF16 and FP8 (rowwise scales) of the same shape."""
     print(f"cublas {label}: M={M} K={K} N={N} bf16, fp8", flush=True)
@@ -43,18 +53,24 @@ def cublas(label, M, K, N):
     torch.cuda.synchronize()
 
 
-# medium M: the compute-bound launches (GR00T's LLM gate/up at 1024 tokens)
-case("w8 1024 kind3 2,1,256", 1024, 2048, 12288, 8, 3, (2, 1, 256))
-case("w4 1024 auto (kind 10)", 1024, 2048, 12288, 4)
-case("w4 1024 kind3 2,1,256", 1024, 2048, 12288, 4, 3, (2, 1, 256))
-cublas("1024 x 2048 -> 12288", 1024, 2048, 12288)
-# small M: the weight-streaming launches
-case("w4 64 auto (kind 10 split)", 64, 2048, 4096, 4)
-case("w8 64 auto", 64, 2048, 4096, 8)
-cublas("64 x 2048 -> 4096", 64, 2048, 4096)
-case("w4 16 auto", 16, 2048, 32768, 4)
-cublas("16 x 2048 -> 32768", 16, 2048, 32768)
-# the policies' own token counts (GR00T's DiT at 41, pi0.5's expert at 50)
-case("w4 41 auto", 41, 1536, 4608, 4)
-case("w4 50 auto", 50, 1024, 8192, 4)
+if "--fused-only" not in sys.argv:  # --fused-only: the fused cases alone
+    # medium M: the compute-bound launches (GR00T's LLM gate/up at 1024 tokens)
+    case("w8 1024 kind3 2,1,256", 1024, 2048, 12288, 8, 3, (2, 1, 256))
+    case("w4 1024 auto (kind 10)", 1024, 2048, 12288, 4)
+    case("w4 1024 kind3 2,1,256", 1024, 2048, 12288, 4, 3, (2, 1, 256))
+    cublas("1024 x 2048 -> 12288", 1024, 2048, 12288)
+    # small M: the weight-streaming launches
+    case("w4 64 auto (kind 10 split)", 64, 2048, 4096, 4)
+    case("w8 64 auto", 64, 2048, 4096, 8)
+    cublas("64 x 2048 -> 4096", 64, 2048, 4096)
+    case("w4 16 auto", 16, 2048, 32768, 4)
+    cublas("16 x 2048 -> 32768", 16, 2048, 32768)
+    # the policies' own token counts (GR00T's DiT at 41, pi0.5's expert at 50)
+    case("w4 41 auto", 41, 1536, 4608, 4)
+    case("w4 50 auto", 50, 1024, 8192, 4)
+# the fused prologue (one launch) against the same site in two launches
+if "--fused" in sys.argv or "--fused-only" in sys.argv:
+    for M, K, N in ((64, 1536, 4608), (16, 2048, 32768)):
+        fused(f"{M} x {K} -> {N}", M, K, N, 2)
+        fused(f"{M} x {K} -> {N}", M, K, N, 0)
 print("profile_kernels: ok")
