@@ -14,10 +14,11 @@ Ops (``torch.ops.fq.*``):
 - ``w4a4_linear(codes, delta, w_packed uint8 [N,K/2], w_scale f32 [N], bias f32 [N]?, out_dtype=bf16) -> [M,N]``
 - ``w8a8_linear(codes, delta, w int8 [N,K], w_scale, bias?, out_dtype=bf16) -> [M,N]``
 - ``w4a16_linear(x bf16/fp16 [M,K], w_packed, w_scale, bias?) -> [M,N]`` like x
-- ``quant_linear(x, inv_scale?, beta, bits, clip_ratio, w, w_scale, bias?, out_dtype=bf16, fuse=1) -> [M,N]``:
-  a site's prologue then its one GEMM, as one launch where the register-A kernel's fused form holds
-  the configuration ``w4a4_linear`` would run (bf16 x, 1-64 tokens), else as the two launches;
-  the same bits either way (``quant_linear_fuses`` says which, for a shape)
+- ``quant_linear(x, inv_scale?, beta, bits, clip_ratio, w, w_scale, bias?, out_dtype=bf16, fuse=0) -> [M,N]``:
+  a site's prologue then its one GEMM: the two launches, or with ``fuse=1`` one launch where the
+  register-A kernel's fused form holds the configuration ``w4a4_linear`` would run (bf16 x, 1-64
+  tokens; ``quant_linear_fuses`` says where). The same bits either way; the fused form is measured
+  slower (docs/kernels.md), so it is not the default
 - ``linear_cfg`` / ``w4a16_cfg``: the same GEMMs with an explicit kernel choice (tests, benchmark)
 - ``set_tuning(device, rows)``: the measured dispatch table (below)
 
@@ -93,7 +94,7 @@ def _register_fakes() -> None:
         return out_2d(codes, w.shape[0], out_dtype or torch.bfloat16)
 
     @torch.library.register_fake("fq::quant_linear")
-    def _quant_linear(x, inv_scale, beta, bits, clip_ratio, w, w_scale, bias, out_dtype=None, fuse=1):
+    def _quant_linear(x, inv_scale, beta, bits, clip_ratio, w, w_scale, bias, out_dtype=None, fuse=0):
         return out_2d(x, w.shape[0], out_dtype or torch.bfloat16)
 
     @torch.library.register_fake("fq::w4a16_linear")
@@ -410,12 +411,14 @@ def w4a16_linear(x: torch.Tensor, w_packed: torch.Tensor, w_scale: torch.Tensor,
 
 def quant_linear(x: torch.Tensor, inv_scale: torch.Tensor | None, beta: int | None, bits: int,
                  w: torch.Tensor, w_scale: torch.Tensor, bias: torch.Tensor | None = None,
-                 clip_ratio: float = 1.0, out_dtype: torch.dtype | None = None, fuse: int = 1) -> torch.Tensor:
+                 clip_ratio: float = 1.0, out_dtype: torch.dtype | None = None, fuse: int = 0) -> torch.Tensor:
     """A site with one GEMM: its prologue then the W{bits}A{bits} GEMM (eq. quant, eq. integer) by
-    ``fq::quant_linear``. One launch where the register-A kernel's fused form holds the shape (W4A4,
-    bf16 x, 1-64 tokens; ``fuse=1`` where no CTA quantizes more than two rows, 2 wherever it fits),
-    else two (on sm_90 the GEMM starts streaming its weights while the prologue runs, by
-    programmatic dependent launch); ``fuse=0`` always two. The same bits either way."""
+    ``fq::quant_linear``: two launches (on sm_90 the GEMM starts streaming its weights while the
+    prologue runs, by programmatic dependent launch). ``fuse=1``: one launch where the register-A
+    kernel's fused form holds the shape (W4A4, bf16 x, 1-64 tokens; :func:`quant_linear_fuses`),
+    its CTAs quantizing the rows and handing them over through global counters; measured slower
+    than the two launches on an H100 and an H200 (docs/kernels.md), so it is opt-in. The same bits
+    either way."""
     _require_eager("quant_linear", x.device)
     if x.dtype not in (torch.bfloat16, torch.float16, torch.float32):
         raise KernelUnavailableError(f"fq kernel 'quant_linear' takes bf16/fp16/fp32 inputs, got {x.dtype}")
@@ -426,8 +429,8 @@ def quant_linear(x: torch.Tensor, inv_scale: torch.Tensor | None, beta: int | No
 
 
 def quant_linear_fuses(device: torch.device | str, bits: int, m: int, k: int, n: int, fuse: int = 1) -> bool:
-    """Whether :func:`quant_linear` runs (m, k, n) at ``bits`` as one launch on ``device`` (the
-    dispatch table installed now included)."""
+    """Whether :func:`quant_linear` with ``fuse`` runs (m, k, n) at ``bits`` as one launch on
+    ``device`` (the dispatch table installed now included)."""
     require("quant_linear", device)
     like = torch.empty(0, device=device)
     return bool(torch.ops.fq.quant_linear_fuses(like, int(bits), int(m), int(k), int(n), int(fuse)))

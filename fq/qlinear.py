@@ -53,15 +53,16 @@ def _kernel_gemm(owner: nn.Module, bits: int, flat: torch.Tensor, d: torch.Tenso
     return op(flat, d, owner.weight_codes, owner.weight_scale, owner.bias, out_dtype=out)
 
 
-def _fused_site_gemm(owner: nn.Module, flat: torch.Tensor, inv_scale: torch.Tensor | None, beta: int, bits: int,
+def _site_quant_linear(owner: nn.Module, flat: torch.Tensor, inv_scale: torch.Tensor | None, beta: int, bits: int,
                      clip: float, x: torch.Tensor, stacked: bool) -> torch.Tensor:
     """A site's prologue and its one GEMM on ``owner``'s weights (a consumer, or the site's
-    :class:`SiteGemm`) in one :func:`fq.kernels.quant_linear` call, [M, n]. Eagerly a stacked GEMM's
+    :class:`SiteGemm`) in one :func:`fq.kernels.quant_linear` call (its default: the two launches),
+    [M, n]. Eagerly a stacked GEMM's
     output is cached for the same input tensor, so its consumers of one call share one launch
     (compiled graphs merge their identical calls: :mod:`fq.compile_passes`)."""
     from . import kernels
     compiling = torch.compiler.is_compiling()
-    key = ("fused", x.dtype)
+    key = ("quant_linear", x.dtype)
     c = owner._cache if stacked and not compiling else None
     if c is not None and c[0] is x and c[1] == x._version and c[2] == key:
         return c[3]
@@ -331,33 +332,34 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
         and pi0.5's sampling loop waits for the GPU before each denoising step: docs/latency.md).
         :func:`set_backend` and fusion drop it, so a compiled call after either traces again.
         The last field says whether the site's prologue and its GEMM go to one
-        :func:`fq.kernels.quant_linear` call: the site has one GEMM (stacked, or one consumer) with
-        the prologue's bits, so no other consumer needs its codes."""
+        :func:`fq.kernels.quant_linear` call (one graph node, no codes between ops): the site has
+        one GEMM (stacked, or one consumer) with the prologue's bits, so no other consumer needs
+        its codes."""
         pro = self.prologue
         if not pro._use_kernel(x):
             return None
         gemm = self.stacked_gemm
         owner = gemm if gemm is not None else self
         n0, n1 = self.columns if gemm is not None else (0, self.out_features)
-        fused = int(owner.bits) == int(pro.bits) and (gemm is not None or len(pro._consumers) == 1)
-        if fused:
+        one_call = int(owner.bits) == int(pro.bits) and (gemm is not None or len(pro._consumers) == 1)
+        if one_call:
             from . import kernels
             kernels.require("quant_linear", x.device)  # remembered once it passes
         return (x.device.type, self.in_features, int(pro.kernel_block()), int(pro.bits), float(pro.clip_ratio),
-                int(owner.bits), int(owner.out_features), int(n0), int(n1), gemm is not None, fused)
+                int(owner.bits), int(owner.out_features), int(n0), int(n1), gemm is not None, one_call)
 
     def _planned_forward(self, x: torch.Tensor, plan: tuple) -> torch.Tensor:
         """The kernel path of :meth:`forward` from its launch plan (inside torch.compile): the
         same prologue and GEMM calls with the same arguments, so the same bits."""
         from . import kernels
-        _, k, beta, abits, clip, wbits, n, n0, n1, stacked, fused = plan
+        _, k, beta, abits, clip, wbits, n, n0, n1, stacked, one_call = plan
         if x.shape[-1] != k:
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {k}")
         pro = self.prologue
         owner = pro._modules["gemm"] if stacked else self
         lead = x.shape[:-1]
-        if fused:
-            y = _fused_site_gemm(owner, x.reshape(-1, k), pro.d_in, beta, abits, clip, x, stacked).reshape(*lead, n)
+        if one_call:
+            y = _site_quant_linear(owner, x.reshape(-1, k), pro.d_in, beta, abits, clip, x, stacked).reshape(*lead, n)
         else:
             codes, delta = kernels.prologue(x.reshape(-1, k), pro.d_in, beta, abits, clip)
             y = _kernel_gemm(owner, wbits, codes, delta, x.dtype).reshape(*lead, n)

@@ -93,7 +93,7 @@ def _linear_entry(bits):
     return linear
 
 
-def _quant_linear_entry(x, inv_scale, beta, bits, w, w_scale, bias=None, clip_ratio=1.0, out_dtype=None, fuse=1):
+def _quant_linear_entry(x, inv_scale, beta, bits, w, w_scale, bias=None, clip_ratio=1.0, out_dtype=None, fuse=0):
     return _flat(lambda v: torch.ops.fqcpu.quant_linear(v, inv_scale, int(beta or 0), int(bits), float(clip_ratio),
                                                         w, w_scale, bias), x)
 

@@ -175,15 +175,18 @@ def run_shapes(shapes, ms, bw, rate, pdl_ab=False, log=print):
                 "int8": lambda: torch._int_mm(Xi, Wi[nxt()]),
                 "fp8": lambda: torch._scaled_mm(X8, W8f[nxt()], scale_a=sa, scale_b=sb, out_dtype=torch.bfloat16),
                 "w4a4": lambda: kernels.quant_linear(X, inv, 64, 4, W4[nxt()], s, b),
-                "w4a4_twolaunch": lambda: kernels.quant_linear(X, inv, 64, 4, W4[nxt()], s, b, fuse=0),
+                "w4a4_fused": lambda: kernels.quant_linear(X, inv, 64, 4, W4[nxt()], s, b, fuse=1),
                 "w4a4_gemm": lambda: torch.ops.fq.w4a4_linear(C4, D4, W4[nxt()], s, b, None),
                 "w8a8": lambda: kernels.quant_linear(X, inv, 64, 8, W8[nxt()], s, b),
                 "w8a8_gemm": lambda: torch.ops.fq.w8a8_linear(C8, D8, W8[nxt()], s, b, None),
                 "prologue": lambda: torch.ops.fq.prologue(Xs[nxt()], inv, 64, 4, 1.0),
             }
-            # w4a4 is fq::quant_linear as a site with one GEMM runs it: one launch where the fused
-            # prologue holds the shape ("w4a4_fused"); w4a4_twolaunch is the prologue kernel then the GEMM
-            r = {"shape": name, "M": M, "K": K, "N": N, "w4a4_fused": _fuses(M, K, N)}
+            # w4a4: fq::quant_linear as a site with one GEMM runs it (the prologue kernel, then the
+            # GEMM); w4a4_fused: its one-launch form (fuse=1), timed where it holds the shape
+            fuses = _fuses(M, K, N)
+            r = {"shape": name, "M": M, "K": K, "N": N, "w4a4_fuses": fuses}
+            if not fuses:
+                fns.pop("w4a4_fused")
             for key, fn in fns.items():
                 r[f"{key}_us"], err = _try(fn)
                 if err:
@@ -214,7 +217,8 @@ def run_shapes(shapes, ms, bw, rate, pdl_ab=False, log=print):
 
 
 def _fuses(M: int, K: int, N: int) -> bool | None:
-    """Whether fq::quant_linear runs W4A4 at (M, K, N) as one launch here (None: this build cannot say)."""
+    """Whether fq::quant_linear's one-launch form (fuse=1) holds W4A4 at (M, K, N) here (None: this
+    build cannot say)."""
     from fq import kernels
     try:
         return kernels.quant_linear_fuses("cuda", 4, M, K, N)
@@ -648,10 +652,10 @@ def weighted_totals(rows: list[dict]) -> dict:
     bf = sum(r["launches"] * r["bf16_us"] for r in rows) / 1e3
     out = {"fq_ms_per_call": fq, "bf16_ms_per_call": bf, "bf16_over_fq": bf / fq if fq else None,
            "launches": sum(r["launches"] for r in rows)}
-    if any(r.get("w4a4_twolaunch_us") for r in rows):  # the fused prologue's A/B: W4A4 sites as two launches
-        two = sum(r["launches"] * (r.get("w4a4_twolaunch_us") or r[FQ_US[r["op"]]]) for r in rows) / 1e3
-        out["fq_twolaunch_ms_per_call"] = two
-        out["fused_launches"] = sum(r["launches"] for r in rows if r.get("w4a4_fused"))
+    if any(r.get("w4a4_fused_us") for r in rows):  # the fused prologue's A/B: its one launch where it fits
+        one = sum(r["launches"] * (r.get("w4a4_fused_us") or r[FQ_US[r["op"]]]) for r in rows) / 1e3
+        out["fq_fused_ms_per_call"] = one
+        out["fused_launches"] = sum(r["launches"] for r in rows if r.get("w4a4_fused_us"))
     return out
 
 
@@ -674,7 +678,7 @@ def run_policy_shapes(sets: dict[str, list[dict]], bw, rate, log=print) -> dict:
         timed_rows = []
         for r in rows:
             t = timed[shape(r)]
-            extra = {k: t.get(k) for k in ("w4a4_twolaunch_us", "w4a4_fused")} if r["op"] == "w4a4" else {}
+            extra = {k: t.get(k) for k in ("w4a4_fused_us", "w4a4_fuses")} if r["op"] == "w4a4" else {}
             timed_rows.append({**r, "bf16_us": t["bf16_us"], FQ_US[r["op"]]: t[FQ_US[r["op"]]], **extra})
         out[name] = {"rows": timed_rows, **weighted_totals(timed_rows)}
     return out
@@ -741,8 +745,8 @@ def select_shapes(spec: str) -> dict[str, tuple[int, int]]:
 
 
 def print_table(rows, out=sys.stdout):
-    # w4a4: fq::quant_linear (one launch where fused, "*"); w4two: the prologue kernel then the GEMM
-    hdr = (f"{'shape':16s} {'M':>5s} {'bf16':>7s} {'int8':>7s} {'fp8':>7s} {'w4a4':>8s} {'w4two':>7s} {'w4gemm':>7s} {'w8a8':>7s} "
+    # w4a4: fq::quant_linear (the prologue kernel, then the GEMM); w4fuse: its one-launch form
+    hdr = (f"{'shape':16s} {'M':>5s} {'bf16':>7s} {'int8':>7s} {'fp8':>7s} {'w4a4':>7s} {'w4fuse':>7s} {'w4gemm':>7s} {'w8a8':>7s} "
            f"{'w8gemm':>7s} {'prolog':>7s} {'roofW4':>7s} | {'x4/bf':>6s} {'x8/bf':>6s} {'x8/fp8':>6s} {'w4/roof':>7s} {'pro%bw':>6s}")
     print(hdr, file=out)
 
@@ -753,7 +757,7 @@ def print_table(rows, out=sys.stdout):
         x8fp8 = (r["fp8_us"] / r["w8a8_us"]) if r.get("fp8_us") and r.get("w8a8_us") else None
         w4roof = (r["w4a4_us"] / r["roof_w4_bytes_us"]) if r.get("w4a4_us") else None
         print(f"{r['shape']:16s} {r['M']:5d} {f(r.get('bf16_us'))} {f(r.get('int8_us'))} {f(r.get('fp8_us'))} "
-              f"{f(r.get('w4a4_us'))}{'*' if r.get('w4a4_fused') else ' '} {f(r.get('w4a4_twolaunch_us'))} "
+              f"{f(r.get('w4a4_us'))} {f(r.get('w4a4_fused_us'))} "
               f"{f(r.get('w4a4_gemm_us'))} {f(r.get('w8a8_us'))} {f(r.get('w8a8_gemm_us'))} "
               f"{f(r.get('prologue_us'))} {f(r.get('roof_w4_us'))} | "
               f"{r.get('w4a4_speedup') or 0:6.2f} {r.get('w8a8_speedup') or 0:6.2f} {x8fp8 or 0:6.2f} "
@@ -845,8 +849,8 @@ def main(argv=None) -> int:
         if not k.endswith("_rows") and k not in ("T3_slower_rows", "T5b_losses"):
             print(f"{k}: {v}")
     for name, p in pol.items():
-        two = (f"; W4A4 sites as two launches {p['fq_twolaunch_ms_per_call']:.2f} ms "
-               f"({p['fused_launches']} of the launches fused)") if "fq_twolaunch_ms_per_call" in p else ""
+        two = (f"; with the one-launch form where it fits {p['fq_fused_ms_per_call']:.2f} ms "
+               f"({p['fused_launches']} of the launches)") if "fq_fused_ms_per_call" in p else ""
         print(f"{name}: quantized projections per call {p['fq_ms_per_call']:.2f} ms in {p['launches']} launches, "
               f"cuBLAS BF16 {p['bf16_ms_per_call']:.2f} ms ({p['bf16_over_fq']:.2f}x){two}")
     print(f"wrote {path}")

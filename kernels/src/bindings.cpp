@@ -620,15 +620,13 @@ Tensor linear_cfg(const Tensor& codes, const Tensor& delta, const Tensor& w, con
 }
 
 // ---------------------------------------------------------------------------------------------
-// A site's prologue then its one W{bits}A{bits} GEMM (eq. quant, eq. integer): one launch where the
-// register-A kernel's fused form (fqk::launch_wgmma_fused) holds the configuration fq::w4a4_linear
-// would run (kind 10 by the dispatch table or the automatic choice; bf16 x, 1-64 tokens,
-// K % 32 == 0, at most 64 channels a consumer thread), else fq::prologue then the GEMM (two
-// launches). The same bits either way. fuse: 0 two launches; 1 fused where no quantizing CTA holds
-// more than kFusedRowsAuto rows (a CTA quantizes its rows one after another); 2 fused wherever the
-// instance fits (tests, and the benchmark's A/B).
-constexpr int64_t kFusedRowsAuto = 2;
-
+// A site's prologue then its one W{bits}A{bits} GEMM (eq. quant, eq. integer). fuse 0 (the default):
+// fq::prologue then the GEMM, two launches. fuse 1: one launch where the register-A kernel's fused
+// form (fqk::launch_wgmma_fused) holds the configuration fq::w4a4_linear would run (kind 10 by the
+// dispatch table or the automatic choice; bf16 x, 1-64 tokens, K % 32 == 0, at most 64 channels a
+// consumer thread), else the two. The same bits either way. The fused form was measured slower
+// than the two launches under programmatic dependent launch (H100 and H200, 2026-12-25,
+// docs/kernels.md): its hand-off through global counters costs more than the kernel boundary.
 // The kind-10 configuration fq::w4a4_linear launches for (M, K, N), or false where it runs another kind.
 bool ra_choice(const Tensor& t, int64_t M, int64_t K, int64_t N, int sms, fqk::WgmmaCfg* out) {
   TunedCfg tc{};
@@ -653,15 +651,14 @@ int64_t fused_plan(const Tensor& like, int64_t bits, int64_t M, int64_t K, int64
       ticket_counters(like.get_device()) == nullptr)
     return 0;
   if (c->split > 1 && fqk::wgmma_tiles(M, N, *c) > kMaxTickets) c->split = 1;  // as run_split_k would
-  const int64_t ctas = std::min<int64_t>({static_cast<int64_t>(fqk::wgmma_grid_ctas(M, N, *c)), sms, M});
-  return fuse == 1 && (M + ctas - 1) / ctas > kFusedRowsAuto ? 0 : ctas;
+  return std::min<int64_t>({static_cast<int64_t>(fqk::wgmma_grid_ctas(M, N, *c)), sms, M});
 }
 
 Tensor quant_linear(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta, int64_t bits,
                     double clip_ratio, const Tensor& w_in, const Tensor& w_scale_in, const c10::optional<Tensor>& bias_in,
                     c10::optional<at::ScalarType> out_dtype, int64_t fuse) {
   const char* name = "fq::quant_linear";
-  TORCH_CHECK(fuse >= 0 && fuse <= 2, name, ": fuse must be 0, 1 or 2, got ", fuse);
+  TORCH_CHECK(fuse == 0 || fuse == 1, name, ": fuse must be 0 or 1, got ", fuse);
   PrologueIn p = prologue_in(x_in, inv_scale, beta, bits, clip_ratio, name);
   c10::cuda::CUDAGuard guard(x_in.device());
   const int64_t M = p.a.M, K = p.a.K;
@@ -827,7 +824,7 @@ TORCH_LIBRARY(fq, m) {
   m.def("w4a16_cfg(Tensor x, Tensor w_packed, Tensor w_scale, Tensor? bias, int nt, int split, int wr=0, "
         "int lean=0) -> Tensor");
   m.def("quant_linear(Tensor x, Tensor? inv_scale, int beta, int bits, float clip_ratio, Tensor w, Tensor w_scale, "
-        "Tensor? bias, ScalarType? out_dtype=None, int fuse=1) -> Tensor");
+        "Tensor? bias, ScalarType? out_dtype=None, int fuse=0) -> Tensor");
   m.def("quant_linear_fuses(Tensor like, int bits, int M, int K, int N, int fuse=1) -> bool");
   m.def("build_info() -> str", &build_info);
   m.def("set_tuning(str device, int[] rows) -> int", &set_tuning);

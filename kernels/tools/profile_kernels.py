@@ -31,7 +31,7 @@ def case(label, M, K, N, bits, kind=0, p=(0, 0, 0), split=0):
 
 
 def fused(label, M, K, N, fuse):
-    """fq::quant_linear of one site (prologue and W4A4 GEMM): fuse 2, one launch; fuse 0, two."""
+    """fq::quant_linear of one site (prologue and W4A4 GEMM): fuse 1, one launch; fuse 0, two."""
     print(f"fused {label}: M={M} K={K} N={N} fuse={fuse} "
           f"(one launch: {kernels.quant_linear_fuses(dev, 4, M, K, N, fuse)})", flush=True)
     x = torch.randn(M, K, device=dev, dtype=torch.bfloat16)
@@ -71,6 +71,6 @@ if "--fused-only" not in sys.argv:  # --fused-only: the fused cases alone
 # the fused prologue (one launch) against the same site in two launches
 if "--fused" in sys.argv or "--fused-only" in sys.argv:
     for M, K, N in ((64, 1536, 4608), (16, 2048, 32768)):
-        fused(f"{M} x {K} -> {N}", M, K, N, 2)
+        fused(f"{M} x {K} -> {N}", M, K, N, 1)
         fused(f"{M} x {K} -> {N}", M, K, N, 0)
 print("profile_kernels: ok")

@@ -555,6 +555,15 @@ def _site_inputs(g, m, k, n, beta, use_inv, zero_rows=True):
     return x, inv, w, wq.to(DEV), s.to(DEV), b.to(DEV), s, b
 
 
+@pytest.fixture
+def heuristic_dispatch():
+    """The automatic kernel choice alone (no dispatch table), the same on every 132-SM GPU; the
+    shipped tables again afterwards."""
+    kernels.install_tuning([])
+    yield
+    kernels.install_tuning()
+
+
 def _site_reference(x, inv, w, s, b, beta, clip, bits=4):
     codes, delta = site_prologue(x.cpu(), bits, inv_scale=None if inv is None else inv.cpu(), beta=beta or None,
                                  clip_ratio=clip)
@@ -576,15 +585,15 @@ def test_quant_linear_fused_instances(rng, tmp_path, wgn, bt, split):
         {"bits": 4, "M": m, "K": k, "N": n, "kind": 10, "p": [1, wgn, bt], "split": split}]}))
     try:
         kernels.install_tuning([table])
-        assert kernels.quant_linear_fuses(DEV, 4, m, k, n, fuse=2)
-        y, names = _kernel_names(lambda: kernels.quant_linear(x, inv, 64, 4, wq, s, b, out_dtype=torch.float32, fuse=2))
+        assert kernels.quant_linear_fuses(DEV, 4, m, k, n, fuse=1)
+        y, names = _kernel_names(lambda: kernels.quant_linear(x, inv, 64, 4, wq, s, b, out_dtype=torch.float32, fuse=1))
     finally:
         kernels.install_tuning()
     assert any(re.search(FUSED_RE, nm) for nm in names) and not any("prologue_kernel" in nm for nm in names), names
     assert torch.equal(y.cpu(), _site_reference(x, inv, w, s_cpu, b_cpu, 64, 1.0))
 
 
-FUSED_AUTO_CASES = [  # m, k, n, beta, inv, clip, fused with fuse=1 (the automatic choice of this build)
+FUSED_AUTO_CASES = [  # m, k, n, beta, inv, clip, whether fuse=1 takes one launch (the automatic choice)
     (41, 1536, 4608, 64, True, 1.0, True),     # GR00T's DiT q/k/v at 41 tokens: 72 CTAs, a row each
     (41, 1536, 1536, 64, True, 1.0, True),     # its attention output: 24 CTAs, two rows each
     (41, 6144, 1536, 64, True, 0.9, True),     # its FF down: split-K
@@ -593,28 +602,29 @@ FUSED_AUTO_CASES = [  # m, k, n, beta, inv, clip, fused with fuse=1 (the automat
     (33, 2048, 2560, 0, True, 0.75, True),     # no rotation, clipped
     (64, 8192, 2048, 64, True, 1.0, True),     # the longest rows one warpgroup holds
     (16, 2048, 8192, 64, True, 1.0, True),     # kind 10 at 16 tokens (wide N): two warpgroups
+    (41, 1536, 64, 64, True, 1.0, True),       # one CTA quantizes all 41 rows
     (50, 16384, 2048, 64, True, 1.0, False),   # K past one warpgroup's rows: two launches
-    (41, 1536, 64, 64, True, 1.0, False),      # one CTA for 41 rows (fuse=1 declines; fuse=2 takes it)
     (7, 2048, 1024, 64, True, 1.0, False),     # the small-M kernel's shape: two launches
 ]
 
 
 @pytest.mark.parametrize("m,k,n,beta,use_inv,clip,fused", FUSED_AUTO_CASES)
-def test_quant_linear_auto(rng, m, k, n, beta, use_inv, clip, fused):
-    """fq::quant_linear with the automatic choice: fused where its plan says (quant_linear_fuses),
-    two launches elsewhere, and every way the same bits as the reference; fuse=0 and fuse=2 too."""
+def test_quant_linear_auto(rng, heuristic_dispatch, m, k, n, beta, use_inv, clip, fused):
+    """fq::quant_linear with the automatic kernel choice: two launches by default, one with fuse=1
+    where its plan says (quant_linear_fuses), and every way the same bits as the reference."""
     import re
     x, inv, w, wq, s, b, s_cpu, b_cpu = _site_inputs(rng, m, k, n, beta, use_inv)
     want = _site_reference(x, inv, w, s_cpu, b_cpu, beta, clip)
     assert kernels.quant_linear_fuses(DEV, 4, m, k, n) is fused
-    for fuse in (0, 1, 2):
+    assert not kernels.quant_linear_fuses(DEV, 4, m, k, n, fuse=0)
+    for fuse in (0, 1):
         y, names = _kernel_names(lambda: kernels.quant_linear(x, inv, beta, 4, wq, s, b, clip_ratio=clip,
                                                               out_dtype=torch.float32, fuse=fuse))
         one = any(re.search(FUSED_RE, nm) for nm in names)
-        assert one is kernels.quant_linear_fuses(DEV, 4, m, k, n, fuse=fuse), (fuse, names)
+        assert one is (fused and fuse == 1), (fuse, names)
         assert one is not any("prologue_kernel" in nm for nm in names), names
         assert torch.equal(y.cpu(), want), f"fuse={fuse}"
-    yb = kernels.quant_linear(x, inv, beta, 4, wq, s, b, clip_ratio=clip)  # bf16: one rounding of the same
+    yb = kernels.quant_linear(x, inv, beta, 4, wq, s, b, clip_ratio=clip, fuse=1)  # bf16: one rounding of the same
     assert torch.equal(yb.cpu(), want.to(torch.bfloat16))
 
 
@@ -624,19 +634,19 @@ def test_quant_linear_takes_two_launches_where_it_cannot_fuse(rng):
     _, _, w8, _, s, b = _gemm_inputs(rng, m, k, n, 8)
     x = _rand_x(rng, m, k, torch.bfloat16).to(DEV)
     inv = (torch.rand(k, generator=rng) + 0.5).to(DEV)
-    assert not kernels.quant_linear_fuses(DEV, 8, m, k, n, fuse=2)
+    assert not kernels.quant_linear_fuses(DEV, 8, m, k, n, fuse=1)
     y = kernels.quant_linear(x, inv, 64, 8, w8.to(DEV), s.to(DEV), b.to(DEV), out_dtype=torch.float32)
     assert torch.equal(y.cpu(), _site_reference(x, inv, w8, s, b, 64, 1.0, bits=8))
     _, _, w4, wq, s4, b4 = _gemm_inputs(rng, m, k, n, 4)
     for dt in (torch.float32, torch.float16):
         xd = _rand_x(rng, m, k, dt).to(DEV)
         yd, names = _kernel_names(lambda: kernels.quant_linear(xd, inv, 64, 4, wq.to(DEV), s4.to(DEV), b4.to(DEV),
-                                                               out_dtype=torch.float32, fuse=2))
+                                                               out_dtype=torch.float32, fuse=1))
         assert any("prologue_kernel" in nm for nm in names), names
         assert torch.equal(yd.cpu(), _site_reference(xd, inv, w4, s4, b4, 64, 1.0))
 
 
-def test_quant_linear_fused_back_to_back_and_in_a_cuda_graph(rng):
+def test_quant_linear_fused_back_to_back_and_in_a_cuda_graph(rng, heuristic_dispatch):
     """Fused launches one after another (each resets the counters the next takes its tickets from,
     and programmatic dependent launch lets the next start early), eagerly and captured in one CUDA
     graph replayed on new inputs: every output the reference's, every replay the eager result."""
@@ -648,7 +658,7 @@ def test_quant_linear_fused_back_to_back_and_in_a_cuda_graph(rng):
         ops.append((x, inv, w, wq, s, b, s_cpu, b_cpu))
 
     def run(xs):
-        return [kernels.quant_linear(xx, inv, 64, 4, wq, s, b, out_dtype=torch.float32)
+        return [kernels.quant_linear(xx, inv, 64, 4, wq, s, b, out_dtype=torch.float32, fuse=1)
                 for xx, (_, inv, _, wq, s, b, _, _) in zip(xs, ops)]
     xs = [o[0] for o in ops]
     for _ in range(3):
@@ -671,7 +681,7 @@ def test_quant_linear_fused_back_to_back_and_in_a_cuda_graph(rng):
             assert torch.equal(o, e)
 
 
-def test_quant_linear_compiles(rng):
+def test_quant_linear_compiles(rng, heuristic_dispatch):
     m, k, n = 41, 1536, 4608
     x, inv, w, wq, s, b, s_cpu, b_cpu = _site_inputs(rng, m, k, n, 64, True)
 
