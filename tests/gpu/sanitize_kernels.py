@@ -1,6 +1,8 @@
 """One run of each kernel on small, tile-unaligned shapes, for compute-sanitizer memcheck
 (tests/gpu/test_kernels.py::test_compute_sanitizer_memcheck runs this under the sanitizer)."""
+import json
 import sys
+import tempfile
 from pathlib import Path
 
 import torch
@@ -67,6 +69,17 @@ for bits in (4, 8):
             s2, b2 = torch.rand(4100, device=dev) + 0.1, torch.randn(4100, device=dev)
             cfg(11, big[0], big[1], w2, s2, b2, bits, 1, 2, 64, torch.bfloat16)
             cfg(11, big[0], big[1], w2, s2, None, bits, 1, 2, 128, torch.float16)  # 99 tiles of 128 x 128
+        if bits == 4 and "10" in units:  # the fused prologue (fq::quant_linear, fuse=1), tiles by a table entry
+            for wgn, bt, split in ((1, 48, 1), (2, 16, 3), (1, 64, 2)):
+                m = min(M, bt - 3)
+                table = Path(tempfile.mkdtemp()) / "fused.json"
+                table.write_text(json.dumps({"device": torch.cuda.get_device_name(), "configs": [
+                    {"bits": 4, "M": m, "K": K, "N": N, "kind": 10, "p": [1, wgn, bt], "split": split}]}))
+                kernels.install_tuning([table])
+                assert kernels.quant_linear_fuses(dev, 4, m, K, N), (wgn, bt, split)
+                kernels.quant_linear(x[:m], inv, 32, 4, wq, s, b, fuse=1)
+                torch.cuda.synchronize()
+            kernels.install_tuning()
 w4 = pack_int4(torch.randint(-7, 8, (N, K), dtype=torch.int8)).to(dev)
 torch.ops.fq.w4a16_linear(x[:5], w4, torch.rand(N, device=dev), None)
 torch.ops.fq.w4a16_cfg(x, w4, torch.rand(N, device=dev), torch.randn(N, device=dev), 8, 2)
