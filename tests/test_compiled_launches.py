@@ -1,6 +1,7 @@
 """The GPU benchmark's launch check, on the CPU: with stand-ins for fq's kernels (custom ops that
 compute the reference math and count their calls), a compiled fq arm of each tiny policy launches
-exactly the quantized GEMMs ``quantized_gemm_shapes`` counts and one prologue per site input.
+exactly the quantized GEMMs ``quantized_gemm_shapes`` counts and one prologue per site input, in
+one graph a compile target without graph breaks (the components, and ``--compile-scope whole``).
 A graph break between the consumers of a fused site, or a merge pass that stopped merging, would
 make a stacked GEMM or a prologue run once per consumer; here that fails a test instead of a GPU
 run.
@@ -41,12 +42,16 @@ def _gemm_launches(calls) -> dict:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy,arm", [("groot_n17", "fq_w4a4"), ("pi05", "fq_w4a4"), ("groot_n17", "fq_w4a4_od8"),
-                                        ("pi05", "fq_w8a8")])
-def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, stand_in_kernels):
+@pytest.mark.parametrize("policy,arm,scope", [("groot_n17", "fq_w4a4", "components"), ("pi05", "fq_w4a4", "components"),
+                                              ("groot_n17", "fq_w4a4_od8", "components"),
+                                              ("pi05", "fq_w8a8", "components"), ("groot_n17", "fq_w4a4", "whole"),
+                                              ("pi05", "fq_w4a4", "whole")])
+def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, scope, stand_in_kernels):
+    """scope: the adapter's compile targets ("components") or its whole-call ones
+    (``--compile-scope whole``: pi0.5's sampling loop in one graph)."""
     from fq.adapters.registry import get_adapter
-    from fq.bench.policy import (PRESET_OF, _load, compile_model, fast_build_preset, prepare_for_latency,
-                                 quantized_gemm_shapes)
+    from fq.bench.policy import (PRESET_OF, _load, compile_model, fast_build_preset, latency_targets,
+                                 prepare_for_latency, quantized_gemm_shapes)
     from fq.policies.build import make_noise, make_observation, sample_actions
     from fq.qlinear import fuse_site_gemms, set_backend
     from fq.recipe import quantize
@@ -71,8 +76,13 @@ def test_compiled_fq_arm_launches_what_gemm_shapes_counts(policy, arm, stand_in_
     torch.testing.assert_close(eager, ref, rtol=0, atol=0)  # the stand-ins compute the reference
     prepare_for_latency(adapter, model)
     torch._dynamo.reset()
-    compile_model(model, adapter.compile_targets, "default", backend=_merging_backend())
+    from torch._dynamo.utils import counters
+    counters.clear()
+    targets = latency_targets(adapter, scope)
+    compile_model(model, targets, "default", backend=_merging_backend())
     sample_actions(model, obs, noise)  # compiles
+    assert not counters["graph_break"], dict(counters["graph_break"])  # one graph a target, nothing eager between
+    assert counters["stats"]["unique_graphs"] == len(targets), dict(counters["stats"])
     stand_in_kernels.clear()
     out = sample_actions(model, obs, noise)
     assert stand_in_kernels["prologue"] == eager_prologues, "a site's prologue ran more than once per input"
