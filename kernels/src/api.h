@@ -85,7 +85,8 @@ bool wgmma_compiled();  // true when the binary holds sm_90a code
 // once sync[1] counts all M rows; the last CTA to finish resets the three counters of `sync`
 // (zero between launches, so launches on one device must not overlap: one stream at a time, as
 // for the split-K tickets). ctas <= the SMs, so every quantizing CTA is resident eventually
-// however many CTAs wait. Same bits as launch_prologue then launch_wgmma.
+// however many CTAs wait. Same bits as launch_prologue then launch_wgmma; measured slower than
+// those two launches (docs/kernels.md), so fq::quant_linear takes it only with fuse=1.
 struct FusedPrologue {
   const void* x;            // [M, K] bf16, row-major contiguous, 16-byte aligned
   const float* inv_scale;   // [K] or nullptr
