@@ -122,6 +122,31 @@ def test_site_prologue_is_transform_then_quantize(rng):
     assert torch.equal(c1, c2) and torch.equal(d1, d2)
 
 
+@pytest.mark.slow
+def test_site_prologue_through_inductor_keeps_its_bits(rng):
+    """The reference prologue compiled by Inductor (C++ on this CPU; one or two fused kernels) gives
+    the eager codes and deltas bit for bit: rows of widely spread magnitude, a zero token, and
+    (unrotated, unclipped) a row whose quotients are all rounding ties. What a prologue fused into
+    the op before it would rely on (docs/kernels.md)."""
+    def rotated(x, inv):
+        return site_prologue(x, 4, inv_scale=inv, beta=64, clip_ratio=0.9)
+
+    def plain(x):
+        return site_prologue(x, 4, beta=None)
+    cases = [(rotated, torch.compile(rotated, backend="inductor", fullgraph=True)),
+             (plain, torch.compile(plain, backend="inductor", fullgraph=True))]
+    for _ in range(4):
+        x = (torch.randn(41, 1536, generator=rng) * torch.exp(3 * torch.randn(41, 1, generator=rng))).bfloat16()
+        x[3] = 0
+        x[5] = 0.5 + torch.randint(-7, 7, (1536,), generator=rng)  # |x| <= 6.5: quotients x / 1 on ties
+        x[5, 0] = 7.0                                                # delta = 7 / 7 = 1
+        inv = torch.rand(1536, generator=rng) + 0.5
+        for (eager, compiled), args in zip(cases, ((x, inv), (x,))):
+            (c0, d0), (c1, d1) = eager(*args), compiled(*args)
+            assert torch.equal(c0, c1) and torch.equal(d0, d1)
+    assert plain(x)[1][5] == 1.0
+
+
 # ---- bad input: clear errors naming the site and value --------------------------------------
 
 def _linear(i, o):
