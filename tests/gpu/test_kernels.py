@@ -110,6 +110,25 @@ def test_prologue_ties_and_extreme_rows(rng, bits, dtype):
         assert torch.equal(delta.cpu(), ref_delta)
 
 
+@pytest.mark.parametrize("beta,clip", [(64, 1.0), (0, 1.0), (64, 0.9)])
+def test_reference_prologue_through_inductor_gives_the_kernels_bits(rng, beta, clip):
+    """The reference prologue (fq.quant.site_prologue) compiled by Inductor for the GPU (Triton)
+    against fq::prologue, bit for bit, ties and zero tokens included: whether the prologue may be
+    fused into the Inductor kernel before it (docs/kernels.md, next steps). No path of the kit runs
+    it yet; the CPU twin is tests/test_quant.py::test_site_prologue_through_inductor_keeps_its_bits."""
+    x = _rand_x(rng, 41, 1536, torch.bfloat16)
+    x[5] = 0.5 + torch.randint(-7, 7, (1536,), generator=rng)  # unrotated, unclipped: quotients on ties
+    x[5, 0] = 7.0
+    x, inv = x.to(DEV), (torch.rand(1536, generator=rng) + 0.5).to(DEV)
+    f = torch.compile(lambda t, s: site_prologue(t, 4, inv_scale=s, beta=beta or None, clip_ratio=clip),
+                      backend="inductor", fullgraph=True)
+    codes, delta = f(x, inv)
+    want_codes, want_delta = kernels.prologue(x, inv, beta, 4, clip)
+    bad = (codes != want_codes).nonzero()
+    assert bad.numel() == 0, f"{bad.shape[0]} codes differ, first at {bad[:5].tolist()}"
+    assert torch.equal(delta, want_delta)
+
+
 def test_prologue_3d_and_noncontiguous(rng):
     x = _rand_x(rng, 24, 512, torch.bfloat16).reshape(2, 12, 512)
     ref_codes, ref_delta = site_prologue(x, 4, beta=64)
