@@ -57,9 +57,9 @@ def _site_quant_linear(owner: nn.Module, flat: torch.Tensor, inv_scale: torch.Te
                      clip: float, x: torch.Tensor, stacked: bool) -> torch.Tensor:
     """A site's prologue and its one GEMM on ``owner``'s weights (a consumer, or the site's
     :class:`SiteGemm`) in one :func:`fq.kernels.quant_linear` call (its default: the two launches),
-    [M, n]. Eagerly a stacked GEMM's
-    output is cached for the same input tensor, so its consumers of one call share one launch
-    (compiled graphs merge their identical calls: :mod:`fq.compile_passes`)."""
+    [M, n]. Eagerly a stacked GEMM's output is cached for the same input tensor, so its consumers
+    of one call share one launch (compiled graphs merge their identical calls:
+    :mod:`fq.compile_passes`)."""
     from . import kernels
     compiling = torch.compiler.is_compiling()
     key = ("quant_linear", x.dtype)

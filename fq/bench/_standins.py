@@ -1,9 +1,9 @@
 """CPU stand-ins for fq's native kernels: custom ops that compute the fq reference math and
 count their calls. Inside :func:`stand_in_kernels`, ``fq.kernels``' Python entry points
-(prologue, W4A4 / W8A8 GEMM, prologue and GEMM together, W4A16) call them instead of the CUDA extension, so a model on the
-kernel backend runs, traces and compiles on a machine with no GPU: the CPU twin of the GPU
-benchmark's launch count (tests/test_compiled_launches.py) and the CPU-overhead benchmark
-(``python -m fq.bench overhead``). They are never a fallback: nothing outside this context
+(prologue, W4A4 / W8A8 GEMM, prologue and GEMM together, W4A16) call them instead of the CUDA
+extension, so a model on the kernel backend runs, traces and compiles on a machine with no GPU:
+the CPU twin of the GPU benchmark's launch count (tests/test_compiled_launches.py) and the
+CPU-overhead benchmark (``python -m fq.bench overhead``). They are never a fallback: nothing outside this context
 reaches them."""
 from __future__ import annotations
 

@@ -103,10 +103,8 @@ PrologueIn prologue_in(const Tensor& x_in, const c10::optional<Tensor>& inv_scal
   return p;
 }
 
-std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta,
-                                    int64_t bits, double clip_ratio) {
-  PrologueIn p = prologue_in(x_in, inv_scale, beta, bits, clip_ratio, "fq::prologue");
-  c10::cuda::CUDAGuard guard(x_in.device());
+// The prologue kernel on checked inputs (under the caller's device guard): (codes, delta).
+std::tuple<Tensor, Tensor> run_prologue(PrologueIn& p) {
   const int64_t M = p.a.M, K = p.a.K;
   Tensor codes = at::empty({M, K}, p.x.options().dtype(at::kChar));
   Tensor delta = at::empty({M}, p.x.options().dtype(at::kFloat));
@@ -116,6 +114,13 @@ std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tens
   p.a.vec_ok = p.a.vec_ok && aligned(p.a.codes, 8);
   check_cuda(fqk::launch_prologue(p.a, at::cuda::getCurrentCUDAStream(), use_pdl(p.x)), "prologue launch");
   return {codes, delta};
+}
+
+std::tuple<Tensor, Tensor> prologue(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, int64_t beta,
+                                    int64_t bits, double clip_ratio) {
+  PrologueIn p = prologue_in(x_in, inv_scale, beta, bits, clip_ratio, "fq::prologue");
+  c10::cuda::CUDAGuard guard(x_in.device());
+  return run_prologue(p);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -667,8 +672,7 @@ Tensor quant_linear(const Tensor& x_in, const c10::optional<Tensor>& inv_scale, 
   fqk::WgmmaCfg c{1, 1, 64};
   const int64_t ctas = fused_plan(p.x, bits, M, K, N, fuse, p.a.x_dtype == fqk::IN_BF16 && p.a.vec_ok, &c);
   if (ctas == 0) {
-    const c10::optional<Tensor> inv = p.inv.defined() ? c10::optional<Tensor>(p.inv) : c10::nullopt;
-    const auto [codes, delta] = prologue(p.x, inv, beta, bits, clip_ratio);
+    const auto [codes, delta] = run_prologue(p);
     return linear_impl(codes, delta, op.w, op.w_scale, op.bias, out_dtype, bits, 0, 0, 0, 0, 0);
   }
   Tensor w = aligned(op.w.data_ptr(), 16) ? op.w : op.w.clone();  // TMA reads 16-byte pieces
