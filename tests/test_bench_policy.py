@@ -841,3 +841,58 @@ def test_stack_float_gives_the_float_arms_the_fq_arms_layout_of_the_modulation(t
     assert "compiled call against the same call eagerly, actions rel. L2: compiled_bf16 " in table(res)
     (written,) = tmp_path.glob("policy-*.json")
     assert written.name.startswith("policy-pi05-tiny-stacked_float-") and written.name.endswith(f"-{res['date']}.json")
+
+
+def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch):
+    """replay_probe: CPU time before, inside and after the replays, and the stream's time before
+    and inside them, from stand-in events whose clock the fake work advances (eager work of 2 ms
+    on the GPU before the replay, 7 ms in it); a call that replays nothing is refused."""
+    import fq.bench.policy as bp
+    clock = {"gpu": 0.0}
+
+    class Event:
+        def __init__(self, enable_timing=False):
+            self.t = None
+
+        def record(self):
+            self.t = clock["gpu"]
+
+        def elapsed_time(self, other):
+            return other.t - self.t
+
+    def spin(ms):
+        t = bp.time.perf_counter()
+        while bp.time.perf_counter() - t < ms / 1e3:
+            pass
+
+    class Graph:
+        def replay(self):
+            spin(0.5)
+            clock["gpu"] += 7.0
+
+    graph, own_replay = Graph(), Graph.replay
+
+    def fn():
+        spin(1.0)
+        clock["gpu"] += 2.0  # eager kernels before the graph
+        torch.cuda.CUDAGraph.replay(graph)
+        spin(0.3)
+
+    monkeypatch.setattr(torch.cuda, "Event", Event)
+    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    monkeypatch.setattr(torch.cuda, "CUDAGraph", Graph)
+    r = bp.replay_probe(fn, calls=3, device=torch.device("cuda"))
+    assert r["replays"] == 1 and r["calls"] == 3
+    assert r["pre_replay_cpu_ms"] >= 1.0 and r["replay_cpu_ms"] >= 0.5 and r["post_replay_cpu_ms"] >= 0.3
+    assert r["pre_replay_cpu_ms"] < 50 and r["replay_cpu_ms"] < 50
+    assert r["gpu_before_replay_ms"] == pytest.approx(2.0) and r["replay_gpu_ms"] == pytest.approx(7.0)
+    assert r["call_ms"] == pytest.approx(9.0)
+    assert Graph.replay is own_replay  # the wrapper is taken off again
+    with pytest.raises(RuntimeError, match="replayed no CUDA graph"):
+        bp.replay_probe(lambda: None, calls=1, device=torch.device("cuda"))
+    with pytest.raises(ValueError, match="needs a CUDA device"):
+        bp.replay_probe(fn, calls=1, device=torch.device("cpu"))
+    from fq.bench.policy import component_table
+    lines = component_table({"arms": {"compiled_bf16": {"replays": r, "components": {}}, "eager_bf16": {"components": {}}}})
+    row = next(line for line in lines if line.startswith("replays: GPU in graphs ms")).split()
+    assert row[-2:] == ["7.00", "-"], lines

@@ -6,8 +6,9 @@ A compiled observation-to-action call is one replayed CUDA graph of 4 000-5 000 
 the timed pi0.5 calls of 2026-12-25 took 6-9 ms more than their GPU work, most of it while the
 CPU was inside ``cudaGraphLaunch`` and before the graph's first kernel (docs/latency.md). This
 benchmark captures graphs of N dependent launches of one kind (a tiny elementwise op, a small
-cuBLAS BF16 GEMM, a float32 cuBLAS GEMV like lerobot's modulation, fq's prologue + W4A4 GEMM with
-programmatic dependent launch on and off) and measures per graph, side by side in one run:
+cuBLAS BF16 GEMM, one at the prefix's 712 x 2048 x 2048, a float32 cuBLAS GEMV like lerobot's
+modulation, an Inductor (Triton) RMSNorm, fq's prologue + W4A4 GEMM with programmatic dependent
+launch on and off) and measures per graph, side by side in one run:
 
 - ``host_us``: the CPU time of ``replay()`` (median of repeats; the stream idle before each);
 - ``single_ms``: CUDA events around one replay on an idle stream: the launch's lag plus the work;
@@ -36,7 +37,8 @@ from .kernels import device_slug
 
 REPO = Path(__file__).resolve().parents[2]
 NODES = (256, 1024, 4096)
-KINDS = ("elementwise", "cublas_bf16", "cublas_f32_gemv", "fq_w4a4_pdl", "fq_w4a4_nopdl")
+KINDS = ("elementwise", "cublas_bf16", "cublas_bf16_712", "cublas_f32_gemv", "inductor_norm", "fq_w4a4_pdl",
+         "fq_w4a4_nopdl")
 
 
 def _step(kind: str, dev: torch.device):
@@ -47,6 +49,14 @@ def _step(kind: str, dev: torch.device):
     if kind == "cublas_bf16":
         w = (torch.randn(512, 512, generator=g) / 512 ** 0.5).to(dev, torch.bfloat16)
         return torch.randn(16, 512, generator=g).to(dev, torch.bfloat16), (lambda x: torch.nn.functional.linear(x, w)), 1
+    if kind == "cublas_bf16_712":  # the prefix's GEMMs: Hopper's TMA kernels (their parameters hold descriptors)
+        w = (torch.randn(2048, 2048, generator=g) / 2048 ** 0.5).to(dev, torch.bfloat16)
+        return torch.randn(712, 2048, generator=g).to(dev, torch.bfloat16), (lambda x: torch.nn.functional.linear(x, w)), 1
+    if kind == "inductor_norm":  # one Triton kernel of Inductor's (an RMSNorm), as in the policies' graphs
+        gain = torch.rand(2048, generator=g).to(dev, torch.bfloat16)
+        norm = torch.compile(lambda x: (x.float() * torch.rsqrt(x.float().pow(2).mean(-1, keepdim=True) + 1e-6)
+                                        ).to(x.dtype) * gain, fullgraph=True)
+        return torch.randn(50, 2048, generator=g).to(dev, torch.bfloat16), norm, 1
     if kind == "cublas_f32_gemv":
         w = (torch.randn(1024, 1024, generator=g) / 1024 ** 0.5).to(dev)
         return torch.randn(1, 1024, generator=g).to(dev), (lambda x: torch.nn.functional.linear(x, w)), 1

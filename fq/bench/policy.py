@@ -373,6 +373,12 @@ def profile_components(model, targets, fn, calls: int, device: torch.device) -> 
             "components_calls": calls}
 
 
+#: the rows of :func:`replay_probe` in the component table (its record keys, their labels)
+REPLAY_ROWS = (("pre_replay_cpu_ms", "replays: CPU before ms"), ("replay_cpu_ms", "replays: CPU in launch ms"),
+               ("post_replay_cpu_ms", "replays: CPU after ms"), ("gpu_before_replay_ms", "replays: GPU waits first ms"),
+               ("replay_gpu_ms", "replays: GPU in graphs ms"), ("call_ms", "replays: whole call ms"))
+
+
 def kernel_category(name: str) -> str:
     """fq_kernels / attention / float_gemm / other, from a CUDA kernel's (demangled) name."""
     low = name.lower()
@@ -538,6 +544,65 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
             for (op, m, k, n), c in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))]
 
 
+@contextlib.contextmanager
+def _watched_replays(device: torch.device):
+    """Wrap ``torch.cuda.CUDAGraph.replay`` (what CUDA-graph trees call): yields a list that gets
+    one ``(cpu_before, cpu_after, event_before, event_after)`` per replay (perf_counter seconds,
+    CUDA events recorded on the current stream around the launch)."""
+    seen, original = [], torch.cuda.CUDAGraph.replay
+
+    def replay(graph, *args, **kwargs):
+        a, b = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+        a.record()
+        t0 = time.perf_counter()
+        out = original(graph, *args, **kwargs)
+        t1 = time.perf_counter()
+        b.record()
+        seen.append((t0, t1, a, b))
+        return out
+
+    torch.cuda.CUDAGraph.replay = replay
+    try:
+        yield seen
+    finally:
+        torch.cuda.CUDAGraph.replay = original
+
+
+def replay_probe(fn, calls: int, device: torch.device) -> dict:
+    """Where a compiled call's time goes around its CUDA-graph replays, from ``calls`` synchronized
+    calls (after the timed ones, so their timing is untouched), medians over the calls:
+    on the CPU, the time from calling ``fn`` to its first replay (``pre_replay_cpu_ms``: Dynamo's
+    guards, the graph trees' checks, input copies), inside the replays (``replay_cpu_ms``: the
+    launches) and after the last (``post_replay_cpu_ms``); on the GPU's stream, from the call's
+    start to the first replay's start (``gpu_before_replay_ms``: the GPU waiting for the host, or
+    eager work before the graph), inside the replays (``replay_gpu_ms``: their work, plus any wait
+    for a launch still being submitted) and the whole call (``call_ms``). A replay whose GPU span
+    far exceeds the kernels' busy time is a graph the GPU runs faster than the CPU launches it."""
+    if device.type != "cuda":
+        raise ValueError("replay_probe needs a CUDA device: it times CUDA-graph replays")
+    rows = []
+    with _watched_replays(device) as seen:
+        for _ in range(calls):
+            seen.clear()
+            torch.cuda.synchronize(device)
+            s, e = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            s.record()
+            t = time.perf_counter()
+            fn()
+            t_end = time.perf_counter()
+            e.record()
+            torch.cuda.synchronize(device)
+            if not seen:
+                raise RuntimeError("replay_probe: the call replayed no CUDA graph (not compiled with CUDA graphs?)")
+            rows.append({"replays": len(seen), "pre_replay_cpu_ms": (seen[0][0] - t) * 1e3,
+                         "replay_cpu_ms": sum(t1 - t0 for t0, t1, _, _ in seen) * 1e3,
+                         "post_replay_cpu_ms": (t_end - seen[-1][1]) * 1e3,
+                         "gpu_before_replay_ms": s.elapsed_time(seen[0][2]),
+                         "replay_gpu_ms": sum(a.elapsed_time(b) for _, _, a, b in seen),
+                         "call_ms": s.elapsed_time(e)})
+    return {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"calls": calls}
+
+
 def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device, trace: Path | None = None) -> None:
     """The profiling pass into ``rec``; a failure of any piece goes to rec["components_error"]
     and leaves the arm's timing alone. ``trace``: where the kernel profile's Chrome trace goes."""
@@ -551,6 +616,11 @@ def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device,
             rec["kernels"] = profile_kernels(fn, device, trace)
         except Exception as e:
             errors.append(f"kernels: {type(e).__name__}: {e}"[:300])
+        if rec.get("compile_mode") == "reduce-overhead":
+            try:
+                rec["replays"] = replay_probe(fn, calls, device)
+            except Exception as e:
+                errors.append(f"replays: {type(e).__name__}: {e}"[:300])
     if errors:
         rec["components_error"] = " | ".join(errors)
 
@@ -971,6 +1041,10 @@ def component_table(result: dict) -> list[str]:
                 if "graph_launch_cpu_ms" in r.get("kernels", {}) else _cell(None) for r in arms.values()))
     if any("host_median_ms" in r for r in arms.values()):
         lines.append(f"{'host ms (timed calls)':{w}s} " + " ".join(_cell(r.get("host_median_ms")) for r in arms.values()))
+    if any("replays" in r for r in arms.values()):
+        for key, label in REPLAY_ROWS:
+            lines.append(f"{label:{w}s} " + " ".join(_cell(r["replays"][key]) if "replays" in r else _cell(None)
+                                                     for r in arms.values()))
     for a, r in arms.items():
         if "components_error" in r:
             lines.append(f"{a}: profiling failed: {r['components_error'][:200]}")

@@ -139,11 +139,17 @@ def test_reference_prologue_through_inductor_keeps_the_codes_and_takes_delta_by_
     amax = z.abs().amax(dim=-1)
     if clip != 1.0:
         amax = amax * torch.tensor(clip, dtype=amax.dtype, device=DEV)
-    assert torch.equal(want_delta, amax / qmax(4))  # the kernel: the IEEE quotient
     by_reciprocal = amax * (1.0 / qmax(4))
-    assert torch.equal(delta, by_reciprocal), (delta - by_reciprocal).abs().max()
     ulp = (delta.view(torch.int32) - want_delta.view(torch.int32)).abs()
-    assert int(ulp.max()) <= 1 and int((ulp > 0).sum()) > 0
+    n = delta.numel()
+    seen = (f"compiled delta: equal to the kernel's at {int((delta == want_delta).sum())} of {n} tokens, to "
+            f"amax * fl(1/q) at {int((delta == by_reciprocal).sum())}, to the eager quotient at "
+            f"{int((delta == amax / qmax(4)).sum())}; ulps from the kernel's: max {int(ulp.max())}, "
+            f"{int((ulp > 0).sum())} nonzero; the kernel's equal to the eager quotient at "
+            f"{int((want_delta == amax / qmax(4)).sum())}")
+    assert torch.equal(want_delta, amax / qmax(4)), seen  # the kernel: the IEEE quotient
+    assert torch.equal(delta, by_reciprocal), seen
+    assert int(ulp.max()) <= 1 and int((ulp > 0).sum()) > 0, seen
 
 
 def test_prologue_3d_and_noncontiguous(rng):
