@@ -373,6 +373,7 @@ def profile_components(model, targets, fn, calls: int, device: torch.device) -> 
             "components_calls": calls}
 
 
+REPLAY_PROBE_CALLS = 7
 #: the rows of :func:`replay_probe` in the component table (its record keys, their labels)
 REPLAY_ROWS = (("pre_replay_cpu_ms", "replays: CPU before ms"), ("replay_cpu_ms", "replays: CPU in launch ms"),
                ("post_replay_cpu_ms", "replays: CPU after ms"), ("gpu_before_replay_ms", "replays: GPU waits first ms"),
@@ -570,7 +571,8 @@ def _watched_replays(device: torch.device):
 
 def replay_probe(fn, calls: int, device: torch.device) -> dict:
     """Where a compiled call's time goes around its CUDA-graph replays, from ``calls`` synchronized
-    calls (after the timed ones, so their timing is untouched), medians over the calls:
+    calls (after the timed ones, so their timing is untouched, and before any profiling pass),
+    medians over the calls:
     on the CPU, the time from calling ``fn`` to its first replay (``pre_replay_cpu_ms``: Dynamo's
     guards, the graph trees' checks, input copies), inside the replays (``replay_cpu_ms``: the
     launches) and after the last (``post_replay_cpu_ms``); on the GPU's stream, from the call's
@@ -616,11 +618,6 @@ def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device,
             rec["kernels"] = profile_kernels(fn, device, trace)
         except Exception as e:
             errors.append(f"kernels: {type(e).__name__}: {e}"[:300])
-        if rec.get("compile_mode") == "reduce-overhead":
-            try:
-                rec["replays"] = replay_probe(fn, calls, device)
-            except Exception as e:
-                errors.append(f"replays: {type(e).__name__}: {e}"[:300])
     if errors:
         rec["components_error"] = " | ".join(errors)
 
@@ -783,6 +780,13 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 return sample_actions(model, obs, noise)
 
             rec.update(time_call(observation_to_action, warmup, iterations, dev))
+            if compiled and dev.type == "cuda" and compile_mode == "reduce-overhead":
+                # before any profiler runs: once torch.profiler has run in a process, its launches
+                # stay slower (the probe after it read 5 ms more host time per call, 2026-12-25)
+                try:
+                    rec["replays"] = replay_probe(observation_to_action, REPLAY_PROBE_CALLS, dev)
+                except Exception as e:  # noqa: BLE001 - the timing stands without it
+                    rec["replays_error"] = f"{type(e).__name__}: {e}"[:300]
             if compiled:  # everything the warm-up and timed calls compiled (before any profiling pass)
                 rec["compile_stats"] = compile_stats()
                 rec["compile_phase_s"] = compile_phase_seconds(time_mark)

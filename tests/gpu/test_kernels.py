@@ -111,45 +111,36 @@ def test_prologue_ties_and_extreme_rows(rng, bits, dtype):
 
 
 @pytest.mark.parametrize("beta,clip", [(64, 1.0), (0, 1.0), (64, 0.9)])
-def test_reference_prologue_through_inductor_keeps_the_codes_and_takes_delta_by_reciprocal(rng, beta, clip):
-    """The reference prologue (fq.quant.site_prologue) compiled by Inductor for the GPU (Triton)
-    against fq::prologue: whether the prologue may be fused into the Inductor kernel before it.
-    Run on an H200 (2026-12-25, 83c519f): the codes were equal bit for bit, ties and zero tokens
-    included, and delta differed in every case. Inductor's GPU lowering turns a division by a
-    constant into a multiplication by its reciprocal (div_prim in torch/_inductor/lowering.py;
-    its CPU lowering does not, which is why the CPU twin,
-    tests/test_quant.py::test_site_prologue_through_inductor_keeps_its_bits, keeps every bit).
-    This test pins that reading: delta equals (r amax) * fl32(1 / q) computed eagerly, and the
-    kernel's IEEE quotient (r amax) / q differs from it by at most one ulp. A fused prologue
-    would thus need a delta that Inductor keeps as a quotient (not done; docs/kernels.md)."""
-    from fq.hadamard import block_fwht
+def test_reference_prologue_through_inductor_keeps_the_codes_and_comes_within_two_ulps_of_delta(rng, beta, clip):
+    """The reference prologue (fq.quant.site_prologue) compiled by Inductor for the GPU (Triton),
+    against the reference on the CPU, which fq::prologue matches bit for bit (asserted here too):
+    whether FQ_PROLOGUE=compiler can keep the kernel's bits. Measured on an H200 (2026-12-25,
+    64c3fe4): the codes were equal, ties and zero tokens included, and delta was not: Inductor
+    lowers the division by the constant q to a multiply by fl(1/q) (as eager CUDA does for a
+    Python-number divisor), so without a rotation delta is exactly ref_amax * fl(1/q), one ulp
+    from the IEEE quotient at about half the tokens; with beta = 64 a few tokens' amax moved as
+    well (the fold-before multiply contracted into the first butterfly's add), up to two ulps.
+    tools/device/compiled_prologue_probe.py measures the settings that could remove both."""
     from fq.quant import qmax
     x = _rand_x(rng, 41, 1536, torch.bfloat16)
     x[5] = 0.5 + torch.randint(-7, 7, (1536,), generator=rng)  # unrotated, unclipped: quotients on ties
     x[5, 0] = 7.0
-    x, inv = x.to(DEV), (torch.rand(1536, generator=rng) + 0.5).to(DEV)
+    inv = torch.rand(1536, generator=rng) + 0.5
+    ref_codes, ref_delta = site_prologue(x, 4, inv_scale=inv, beta=beta or None, clip_ratio=clip)
+    xd, invd = x.to(DEV), inv.to(DEV)
+    want_codes, want_delta = kernels.prologue(xd, invd, beta, 4, clip)
+    assert torch.equal(want_codes.cpu(), ref_codes) and torch.equal(want_delta.cpu(), ref_delta)
     f = torch.compile(lambda t, s: site_prologue(t, 4, inv_scale=s, beta=beta or None, clip_ratio=clip),
                       backend="inductor", fullgraph=True)
-    codes, delta = f(x, inv)
-    want_codes, want_delta = kernels.prologue(x, inv, beta, 4, clip)
-    bad = (codes != want_codes).nonzero()
+    codes, delta = (t.cpu() for t in f(xd, invd))
+    bad = (codes != ref_codes).nonzero()
     assert bad.numel() == 0, f"{bad.shape[0]} codes differ, first at {bad[:5].tolist()}"
-    z = x.float() * inv
-    z = block_fwht(z, beta) if beta else z
-    amax = z.abs().amax(dim=-1)
-    if clip != 1.0:
-        amax = amax * torch.tensor(clip, dtype=amax.dtype, device=DEV)
-    by_reciprocal = amax * (1.0 / qmax(4))
-    ulp = (delta.view(torch.int32) - want_delta.view(torch.int32)).abs()
-    n = delta.numel()
-    seen = (f"compiled delta: equal to the kernel's at {int((delta == want_delta).sum())} of {n} tokens, to "
-            f"amax * fl(1/q) at {int((delta == by_reciprocal).sum())}, to the eager quotient at "
-            f"{int((delta == amax / qmax(4)).sum())}; ulps from the kernel's: max {int(ulp.max())}, "
-            f"{int((ulp > 0).sum())} nonzero; the kernel's equal to the eager quotient at "
-            f"{int((want_delta == amax / qmax(4)).sum())}")
-    assert torch.equal(want_delta, amax / qmax(4)), seen  # the kernel: the IEEE quotient
-    assert torch.equal(delta, by_reciprocal), seen
-    assert int(ulp.max()) <= 1 and int((ulp > 0).sum()) > 0, seen
+    ulp = (delta.view(torch.int32) - ref_delta.view(torch.int32)).abs()
+    assert int(ulp.max()) <= 2 and int((ulp > 0).sum()) > 0, ulp
+    if beta == 0 and clip == 1.0:  # amax is exact here: delta is the reciprocal multiply, bit for bit
+        amax = (x.float() * inv).abs().amax(dim=-1)
+        assert torch.equal(ref_delta, amax / qmax(4))  # the CPU reference: the IEEE quotient
+        assert torch.equal(delta, amax * torch.tensor(1.0 / qmax(4), dtype=torch.float32))
 
 
 def test_prologue_3d_and_noncontiguous(rng):
@@ -599,10 +590,12 @@ def _site_inputs(g, m, k, n, beta, use_inv, zero_rows=True):
 
 def test_compiled_prologue_by_the_compiler_launches_only_fq_gemms(rng):
     """set_prologue_impl("compiler") on the GPU: a fused gate/up site behind an RMSNorm-like
-    scaling, compiled with CUDA graphs, runs no fq prologue kernel and one fq GEMM, and its
-    outputs stay within float32 rounding (then one bf16 rounding) of the eager kernel path: the
-    codes equal fq::prologue's, delta within one ulp (Inductor's reciprocal), so a code flips
-    only where z / delta lies within an ulp of a tie. Written in session 32, not yet run."""
+    scaling, compiled with CUDA graphs, runs no fq prologue kernel and one fq GEMM. Its outputs, on
+    a bf16 input the graph takes as it is, stay within one bf16 rounding of the eager kernel path
+    (codes equal, delta within two ulps: test_reference_prologue_through_inductor_...). Behind the
+    norm they do not: run on an H200 (2026-12-25, 64c3fe4), 47% of the outputs moved by more than
+    that, because Inductor fuses the norm into the prologue and skips the bf16 rounding of the
+    norm's output that eager and the kernel path quantize (tools/device/compiled_prologue_probe.py)."""
     from fq.qlinear import QuantLinear, SitePrologue, fuse_site_gemms, set_prologue_impl
     from fq.transforms import BlockHadamard, Transform
     d = 1024
@@ -614,20 +607,25 @@ def test_compiled_prologue_by_the_compiler_launches_only_fq_gemms(rng):
     assert fuse_site_gemms(torch.nn.ModuleList(mods)) == 1
     gain = (torch.rand(d, generator=rng) + 0.5).to(DEV, torch.bfloat16)
 
-    def f(x):
+    def behind_norm(x):
         h = (x.float() * torch.rsqrt(x.float().pow(2).mean(-1, keepdim=True) + 1e-6)).to(x.dtype) * gain
         return [m(h) for m in mods]
+
+    def plain(x):
+        return [m(x) for m in mods]
     x = _rand_x(rng, 50, d, torch.bfloat16, zero_rows=False).to(DEV)
     set_prologue_impl("compiler")
     try:
-        eager = f(x)
-        got, names = _compiled_and_profiled(f, x)
+        _, names = _compiled_and_profiled(behind_norm, x)
+        eager = plain(x)
+        got, plain_names = _compiled_and_profiled(plain, x)
     finally:
         set_prologue_impl("kernel")
-    fq_names = [n for n in names if "fqk::" in n]
-    assert not [n for n in fq_names if "prologue_kernel" in n] and len(fq_names) == 1, fq_names
+    for ns in (names, plain_names):
+        fq_names = [n for n in ns if "fqk::" in n]
+        assert not [n for n in fq_names if "prologue_kernel" in n] and len(fq_names) == 1, fq_names
     for a, b in zip(got, eager):
-        torch.testing.assert_close(a.float(), b.float(), rtol=2 ** -6, atol=1e-3)
+        torch.testing.assert_close(a.float(), b.float(), rtol=2 ** -7, atol=1e-5)
 
 
 @pytest.fixture
