@@ -40,8 +40,10 @@ def set_prologue_impl(impl: str) -> None:
     fq::prologue launch a site; ``"compiler"``, the reference's torch operations
     (:func:`fq.quant.site_prologue`), which the compiler may fuse with the operation before the
     site (its norm or residual add), with only the GEMM launched by fq. Eager calls launch
-    fq::prologue either way. Inductor's GPU code gives fq::prologue's codes bit for bit and delta
-    within one ulp (it multiplies by 1/q where the kernel divides by q; tests/gpu/test_kernels.py).
+    fq::prologue either way. **Not faithful to the kernel's numerics yet** (H200, 2026-12-25): on
+    a bf16 input as it is, Inductor's GPU code gives fq::prologue's codes and delta within two ulps
+    (it multiplies by 1/q where the kernel divides by q); behind a norm it fuses away the norm's
+    bf16 rounding and quantizes other values (docs/kernels.md, tests/gpu/test_kernels.py).
     Read when a consumer's launch plan is made (each eager call); ``FQ_PROLOGUE`` sets it at
     import. An experiment for the whole-policy latency (docs/latency.md)."""
     global _prologue_impl
@@ -390,8 +392,8 @@ class QuantLinear(_ModeFlagOnly, _StackedRows, nn.Module):
     def _planned_forward(self, x: torch.Tensor, plan: tuple) -> torch.Tensor:
         """The kernel path of :meth:`forward` from its launch plan (inside torch.compile): the
         same prologue and GEMM calls with the same arguments, so the same bits (with the plan's
-        ``by_compiler``, the prologue as the reference's operations: on the GPU the same codes and
-        delta within one ulp, :func:`set_prologue_impl`)."""
+        ``by_compiler``, the prologue as the reference's operations, which on the GPU is not yet
+        bit-faithful: :func:`set_prologue_impl`)."""
         _, k, beta, abits, clip, wbits, n, n0, n1, stacked, by_compiler, one_call = plan
         if x.shape[-1] != k:
             raise SiteError(f"consumer '{self.name}': input has {x.shape[-1]} channels, expected {k}")

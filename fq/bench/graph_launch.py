@@ -3,9 +3,8 @@
     python -m fq.bench graph_launch [--nodes 256,1024,4096] [--out results/bench]
 
 A compiled observation-to-action call is one replayed CUDA graph of 4 000-5 000 kernels, and
-the timed pi0.5 calls of 2026-12-25 took 6-9 ms more than their GPU work, most of it while the
-CPU was inside ``cudaGraphLaunch`` and before the graph's first kernel (docs/latency.md). This
-benchmark captures graphs of N dependent launches of one kind (a tiny elementwise op, a small
+the timed pi0.5 calls of 2026-12-25 took 6-9 ms more than their GPU work, some of it inside
+``cudaGraphLaunch`` (docs/latency.md). This benchmark captures graphs of N dependent launches of one kind (a tiny elementwise op, a small
 cuBLAS BF16 GEMM, one at the prefix's 712 x 2048 x 2048, a float32 cuBLAS GEMV like lerobot's
 modulation, an Inductor (Triton) RMSNorm, fq's prologue + W4A4 GEMM with programmatic dependent
 launch on and off) and measures per graph, side by side in one run:
