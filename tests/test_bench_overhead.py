@@ -86,3 +86,21 @@ def test_forwards_both_times_the_engine_and_the_stock_forwards_in_the_same_round
     assert "decorated" in engine["guards"]["action_head.get_action_with_features"]["note"]
     with pytest.raises(ValueError, match="forwards"):
         run("groot_n17", ["compiled_bf16"], depth="tiny", forwards="some")
+
+
+def test_whole_scope_with_guard_evaluation_skipped_is_named_and_timed(tmp_path):
+    """--scope whole times the one compile target of the whole call; --skip-guard-eval times the
+    calls under Dynamo's skip_guard_eval_unsafe stance, and both are named in the record, the
+    file name and the table; the stance is left as it was."""
+    from fq.bench.overhead import run, table
+    res = run("pi05", ["compiled_bf16"], calls=2, repeats=2, rounds=1, depth="tiny", scope="whole",
+              skip_guard_eval=True, out_dir=tmp_path)
+    written = json.loads((tmp_path / f"overhead-pi05-tiny_depth-whole-skip_guard_eval-cpu-{res['date']}.json").read_text())
+    assert written["scope"] == "whole" and written["skip_guard_eval"] is True
+    r = res["arms"]["compiled_bf16"]
+    assert list(r["components"]) == ["model.sample_actions"] and r["components"]["model.sample_actions"]["calls_per_obs"] == 1
+    assert r["stand_in_calls_while_timed"] == 0 and r["compile_stats"]["unique_graphs"] >= 1
+    assert 0 < r["call_ms"]["min"] <= r["call_ms"]["median"]
+    assert "scope: whole, guard evaluation skipped" in table(res).splitlines()[0]
+    import torch._dynamo.eval_frame as ef
+    assert not ef._stance.skip_guard_eval_unsafe

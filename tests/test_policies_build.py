@@ -143,7 +143,8 @@ def test_actions_shape_and_shared_noise(models, family):
 def test_sample_actions_puts_a_training_model_in_eval_mode_and_does_not_walk_an_eval_one(models, family,
                                                                                         monkeypatch):
     """eval() visits every module (about 4 ms per call for the full pi0.5 on a workstation CPU,
-    at the start of each timed call while the GPU waits): done once, not at every call."""
+    at the start of each timed call while the GPU waits): done once, not at every call, neither
+    by sample_actions nor inside lerobot's call."""
     model = models[family]
     obs, noise = make_observation(model, batch=1, seed=0), make_noise(model, batch=1, seed=0)
     model.train()
@@ -157,8 +158,24 @@ def test_sample_actions_puts_a_training_model_in_eval_mode_and_does_not_walk_an_
         return real(self, mode)
     monkeypatch.setattr(nn.Module, "train", train)
     assert torch.equal(sample_actions(model, obs, noise), first)
-    # lerobot's PI05Policy.predict_action_chunk calls self.eval() itself; GR00T's get_action does not
-    assert sum(m is model for m in walked) == (1 if family == "pi05" else 0), len(walked)
+    # lerobot's PI05Policy.predict_action_chunk calls self.eval() at every call; sample_actions runs
+    # its steps without it (_pi05_action_chunk); GR00T's get_action has none
+    assert walked == [], len(walked)
+
+
+def test_pi05_call_without_its_eval_walk_is_lerobots_predict_action_chunk(models):
+    """The pi0.5 path of sample_actions (lerobot's predict_action_chunk less its per-call eval())
+    against lerobot's own method on fresh observations and noise: bit for bit."""
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    from fq.policies.build import _pi05_action_chunk
+    model = models["pi05"]
+    model.eval()
+    for seed in (3, 4):
+        obs, noise = make_observation(model, batch=2, seed=seed), make_noise(model, batch=2, seed=seed)
+        want = PI05Policy.predict_action_chunk(model, obs, noise=noise)
+        assert torch.equal(_pi05_action_chunk(model, obs, noise=noise), want)
+        assert torch.equal(sample_actions(model, obs, noise), want)
 
 
 def test_groot_noise_injection_is_the_native_path(models):

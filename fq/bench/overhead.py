@@ -162,12 +162,15 @@ def guard_checks(model, targets, call, *, repeats: int, checks: int = 100) -> di
     return out
 
 
-def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, targets=None) -> dict:
+def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, targets=None,
+                skip_guard_eval: bool = False) -> dict:
     """One built arm: compile its targets (outputs cached), then CPU ms per observation-to-action
     call in each compile target, in the rest (glue) and in the whole call, each the minimum and
     the median over ``repeats`` of the mean over ``calls`` calls, the garbage collector off while
     timed. The compiled wrappers are removed afterwards. ``targets``: the compile targets (default:
-    the adapter's)."""
+    the adapter's). ``skip_guard_eval``: the timed calls under
+    ``torch.compiler.set_stance(skip_guard_eval_unsafe=True)`` (Dynamo runs a target's compiled
+    code without checking its guards, where the target has one compiled entry)."""
     from torch._dynamo.utils import counters
 
     from ._standins import CALLS
@@ -185,8 +188,9 @@ def measure_arm(adapter, model, call, *, calls: int, repeats: int, guards: str, 
         gc.collect()
         gc.disable()
         try:
-            runs = [profile_components(model, targets, call, calls, torch.device("cpu"))
-                    for _ in range(repeats)]
+            with torch.compiler.set_stance("default", skip_guard_eval_unsafe=skip_guard_eval):
+                runs = [profile_components(model, targets, call, calls, torch.device("cpu"))
+                        for _ in range(repeats)]
         finally:
             gc.enable()
         kernel_calls = sum(CALLS.values())
@@ -223,12 +227,14 @@ FORWARDS = ("engine", "stock", "both")
 
 
 def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, rounds: int = 2, guards: str = "all",
-        seed: int = 0, depth: str = "full", forwards: str = "engine", out_dir: Path | None = None) -> dict:
+        seed: int = 0, depth: str = "full", forwards: str = "engine", scope: str = "components",
+        skip_guard_eval: bool = False, out_dir: Path | None = None) -> dict:
     """Every arm built first, then ``rounds`` rounds that compile and time each arm in turn.
     ``depth``: the tiny policy at the full model's layer counts, or at its own (tests).
     ``forwards``: "engine" (the adapters' engine-style forwards, as the GPU benchmark runs them),
     "stock" (lerobot's own) or "both": every arm twice, the stock one named ``<arm>@stock``, in
-    the same rounds (the A/B of those forwards)."""
+    the same rounds (the A/B of those forwards). ``scope``: the compile targets, as
+    ``fq.bench policy --compile-scope``; ``skip_guard_eval``: see :func:`measure_arm`."""
     from ._standins import stand_in_kernels
     if guards not in GUARDS:
         raise ValueError(f"guards must be one of {', '.join(GUARDS)}, got {guards!r}")
@@ -240,7 +246,8 @@ def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, roun
     result = {"benchmark": "overhead", "policy": policy, "depth": depth, "spec": repr(tiny_spec(policy, depth)),
               "device": "cpu", "cpu": platform.processor() or platform.machine(),
               "date": _dt.date.today().isoformat(), "commit": checkout_commit(), "torch": torch.__version__,
-              "guards": guards, "forwards": forwards, "calls": calls, "repeats": repeats, "rounds": rounds,
+              "guards": guards, "forwards": forwards, "scope": scope, "skip_guard_eval": skip_guard_eval,
+              "calls": calls, "repeats": repeats, "rounds": rounds,
               "note": "fq kernels replaced by CPU stand-ins; compiled graphs return cached outputs: only "
                       "Dynamo's per-call work and the glue between compile targets are timed (one thread)",
               "arms": {}}
@@ -255,9 +262,10 @@ def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, roun
             for i in range(rounds):
                 for label, _, engine in variants:
                     adapter, model, call = built[label]
-                    targets = latency_targets(adapter, "components", engine)
+                    targets = latency_targets(adapter, scope, engine)
                     by_round[label].append(measure_arm(adapter, model, call, calls=calls, repeats=repeats,
-                                                       guards=guards, targets=targets))
+                                                       guards=guards, targets=targets,
+                                                       skip_guard_eval=skip_guard_eval))
                     print(json.dumps({"round": i, label: by_round[label][-1]["call_ms"]}), flush=True)
     finally:
         torch.set_num_threads(threads)
@@ -271,7 +279,8 @@ def run(policy: str, arms: list[str], *, calls: int = 20, repeats: int = 5, roun
         g = "" if guards == "all" else f"-guards_{guards}"
         d = "" if depth == "full" else f"-{depth}_depth"
         f = "" if forwards == "engine" else f"-{forwards}_forwards"
-        path = out_dir / f"overhead-{policy}{d}{g}{f}-cpu-{result['date']}.json"
+        w = ("" if scope == "components" else f"-{scope}") + ("-skip_guard_eval" if skip_guard_eval else "")
+        path = out_dir / f"overhead-{policy}{d}{g}{f}{w}-cpu-{result['date']}.json"
         path.write_text(json.dumps(result, indent=1, default=str))
         result["written"] = str(path)
     print(table(result))
@@ -288,7 +297,9 @@ def table(result: dict) -> str:
     def row(label, cells):
         return f"{label:{w}s} " + " ".join(cells)
     lines = [f"{result['policy']} (tiny widths, {result.get('depth', 'full')} depth): CPU ms per compiled observation-to-action call, "
-             f"{result['cpu']}, {result['date']}, commit {result['commit']}, guards: {result['guards']}",
+             f"{result['cpu']}, {result['date']}, commit {result['commit']}, guards: {result['guards']}, "
+             f"scope: {result.get('scope', 'components')}"
+             + (", guard evaluation skipped" if result.get("skip_guard_eval") else ""),
              row("", (f"{a:>18s}" for a in arms))]
     for n in names:
         lines.append(row(n, (f"{r['components'][n]['min']:9.3f} x{r['components'][n]['calls_per_obs']:<7.3g}"
@@ -325,8 +336,12 @@ def main(argv=None) -> int:
     p.add_argument("--forwards", default="engine", choices=FORWARDS,
                    help="the adapters' engine-style forwards (default, as the GPU benchmark), lerobot's own, "
                         "or both in the same rounds (arms named <arm>@stock)")
+    p.add_argument("--scope", default="components", choices=["components", "whole"],
+                   help="compile targets, as fq.bench policy --compile-scope")
+    p.add_argument("--skip-guard-eval", action="store_true",
+                   help="time the calls under torch.compiler.set_stance(skip_guard_eval_unsafe=True)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
     a = p.parse_args(argv)
     run(a.policy, a.arms.split(","), calls=a.calls, repeats=a.repeats, rounds=a.rounds, guards=a.guards, seed=a.seed,
-        depth=a.depth, forwards=a.forwards, out_dir=Path(a.out))
+        depth=a.depth, forwards=a.forwards, scope=a.scope, skip_guard_eval=a.skip_guard_eval, out_dir=Path(a.out))
     return 0

@@ -694,7 +694,7 @@ def sample_actions(
         # a model cast to float64 (exactness tests) gets float64 noise, as its action_in_proj expects.
         noise_dtype = torch.float64 if model.model.action_in_proj.weight.dtype == torch.float64 else torch.float32
         kwargs = {} if noise is None else {"noise": noise.to(_model_device(model), noise_dtype)}
-        actions = model.predict_action_chunk(obs, **kwargs)
+        actions = _pi05_action_chunk(model, obs, **kwargs)
     else:
         if noise is None:
             actions = model.get_action(dict(obs))["action_pred"]
@@ -706,6 +706,23 @@ def sample_actions(
     if action_dim is not None:
         actions = actions[..., :action_dim]
     return actions
+
+
+def _pi05_action_chunk(policy: nn.Module, batch: dict[str, torch.Tensor], **kwargs) -> torch.Tensor:
+    """``PI05Policy.predict_action_chunk(batch, **kwargs)`` without the ``self.eval()`` it makes at
+    every call: the same operations in the same order (image preprocessing, the model's
+    ``sample_actions``, the slice to the configured action dimension), under ``torch.no_grad``.
+    That ``eval()`` walks every module of the policy and sets its flag again (560 modules in
+    compiled BF16, 276 in W4A4, whose sites are fused: 2.6 against 1.5 ms of CPU per call on a
+    two-core workstation, 2026-12-25), host time a compiled call's GPU waits for; the policy is
+    already in eval mode (:func:`sample_actions` switches a model in training mode once).
+    tests/test_policies_build.py checks it bit for bit against lerobot's method."""
+    from lerobot.utils.constants import ACTION, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
+    with torch.no_grad():
+        images, img_masks = policy._preprocess_images(batch)
+        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        actions = policy.model.sample_actions(images, img_masks, tokens, masks, **kwargs)
+        return actions[:, :, :policy.config.output_features[ACTION].shape[0]]
 
 
 # --------------------------------------------------------------------------------------------
