@@ -1,6 +1,7 @@
 """The whole-policy latency harness on CPU with tiny policies (no timing claims): the compile
 targets, the per-arm build / first-call times, and the per-component profiling pass."""
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -651,13 +652,9 @@ def test_time_call_keeps_the_garbage_collector_off_only_during_the_timed_calls()
         gc.enable()
 
 
-def test_time_call_reports_the_host_time_to_return_apart_from_the_call(monkeypatch):
-    """host_median_ms is the CPU's time inside fn (its launches), the latency the stream time
-    between events around it: a call that returns at once while its work runs on keeps the two
-    apart. CUDA events and the synchronization are stand-ins whose clock the fake work advances."""
-    import types
-
-    import fq.bench.policy as bp
+def _fake_cuda_clock(monkeypatch) -> dict:
+    """Stand-ins for CUDA events (they read ``clock["gpu"]``, which the fake work advances) and for
+    the synchronization; returns the clock."""
     clock = {"gpu": 0.0}
 
     class Event:
@@ -670,14 +667,29 @@ def test_time_call_reports_the_host_time_to_return_apart_from_the_call(monkeypat
         def elapsed_time(self, other):
             return other.t - self.t
 
-    def fn():  # 2 ms on the host; then the GPU works 9 ms more past the end event's record
-        t = bp.time.perf_counter()
-        while bp.time.perf_counter() - t < 2e-3:
-            pass
-        clock["gpu"] += 11.0
-
     monkeypatch.setattr(torch.cuda, "Event", Event)
     monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
+    return clock
+
+
+def _spin(ms: float) -> None:
+    """Busy-wait ``ms`` of host time."""
+    t = time.perf_counter()
+    while time.perf_counter() - t < ms / 1e3:
+        pass
+
+
+def test_time_call_reports_the_host_time_to_return_apart_from_the_call(monkeypatch):
+    """host_median_ms is the CPU's time inside fn (its launches), the latency the stream time
+    between events around it: a call that returns at once while its work runs on keeps the two
+    apart. CUDA events and the synchronization are stand-ins whose clock the fake work advances."""
+    import fq.bench.policy as bp
+    clock = _fake_cuda_clock(monkeypatch)
+
+    def fn():  # 2 ms on the host; then the GPU works 9 ms more past the end event's record
+        _spin(2.0)
+        clock["gpu"] += 11.0
+
     r = bp.time_call(fn, warmup=1, iterations=5, device=torch.device("cuda"))
     assert r["median_ms"] == pytest.approx(11.0)
     assert 2.0 <= r["host_median_ms"] < 11.0
@@ -848,38 +860,21 @@ def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch):
     and inside them, from stand-in events whose clock the fake work advances (eager work of 2 ms
     on the GPU before the replay, 7 ms in it); a call that replays nothing is refused."""
     import fq.bench.policy as bp
-    clock = {"gpu": 0.0}
-
-    class Event:
-        def __init__(self, enable_timing=False):
-            self.t = None
-
-        def record(self):
-            self.t = clock["gpu"]
-
-        def elapsed_time(self, other):
-            return other.t - self.t
-
-    def spin(ms):
-        t = bp.time.perf_counter()
-        while bp.time.perf_counter() - t < ms / 1e3:
-            pass
+    clock = _fake_cuda_clock(monkeypatch)
 
     class Graph:
         def replay(self):
-            spin(0.5)
+            _spin(0.5)
             clock["gpu"] += 7.0
 
     graph, own_replay = Graph(), Graph.replay
 
     def fn():
-        spin(1.0)
+        _spin(1.0)
         clock["gpu"] += 2.0  # eager kernels before the graph
         torch.cuda.CUDAGraph.replay(graph)
-        spin(0.3)
+        _spin(0.3)
 
-    monkeypatch.setattr(torch.cuda, "Event", Event)
-    monkeypatch.setattr(torch.cuda, "synchronize", lambda device=None: None)
     monkeypatch.setattr(torch.cuda, "CUDAGraph", Graph)
     r = bp.replay_probe(fn, calls=3, device=torch.device("cuda"))
     assert r["replays"] == 1 and r["calls"] == 3
