@@ -40,10 +40,11 @@ def set_prologue_impl(impl: str) -> None:
     fq::prologue launch a site; ``"compiler"``, the reference's torch operations
     (:func:`fq.quant.site_prologue`), which the compiler may fuse with the operation before the
     site (its norm or residual add), with only the GEMM launched by fq. Eager calls launch
-    fq::prologue either way. **Not faithful to the kernel's numerics yet** (H200, 2026-12-25): on
-    a bf16 input as it is, Inductor's GPU code gives fq::prologue's codes and delta within two ulps
-    (it multiplies by 1/q where the kernel divides by q); behind a norm it fuses away the norm's
-    bf16 rounding and quantizes other values (docs/kernels.md, tests/gpu/test_kernels.py).
+    fq::prologue either way. **Not the kernel's bits** (H200 and CPU, 2026-12-25): on a bf16 input
+    as it is, Inductor's GPU code gives fq::prologue's codes, and delta within two ulps (it
+    multiplies by 1/q where the kernel divides by q); fused behind a norm it quantizes the norm's
+    output as the fused kernel computes it, a few codes in a thousand away from the separately
+    compiled norm's (docs/kernels.md, tests/gpu/test_kernels.py). Not the default.
     Read when a consumer's launch plan is made (each eager call); ``FQ_PROLOGUE`` sets it at
     import. An experiment for the whole-policy latency (docs/latency.md)."""
     global _prologue_impl

@@ -262,3 +262,23 @@ def test_ab_kernels_times_each_carried_library_then_this_build(tmp_path):
     assert this.startswith("lib=this commit=abc1234") and f"--out {work} " in this + " "
     assert "ab_kernels done" in r.stdout and (work / "ncu.txt").read_text().strip() == "profiled"
     assert (out / "lease.tgz").exists() and (work / "gpu.txt").read_text().startswith("name")
+
+
+def test_compiled_prologue_probe_runs_on_the_cpu_with_stand_in_kernels(monkeypatch):
+    """tools/device/compiled_prologue_probe.py's measurement, run on the CPU (stand-in kernels,
+    Inductor's C++ backend, which keeps the reference's bits): every case is counted, and the
+    prologue alone matches the kernel at every token and code, as the CPU twin of the GPU test
+    says (tests/test_quant.py)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("probe", ROOT / "tools" / "device" / "compiled_prologue_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    monkeypatch.setenv("FQ_PROBE_DEVICE", "cpu")
+    rows = probe.child()
+    assert set(rows) == {"prologue beta 64", "prologue beta 0", "norm then prologue"}
+    for case in ("prologue beta 64", "prologue beta 0"):
+        assert rows[case]["tokens"] == 256
+        assert rows[case]["delta_equal"] == 256 and rows[case]["codes_equal"] == 1.0, (case, rows[case])
+    norm = rows["norm then prologue"]
+    assert 0.0 < norm["codes_equal"] <= 1.0 and 0.0 < norm["compiled_norm_equal_to_eager"] <= 1.0
+    assert norm["codes_equal"] > 0.99  # a fused norm moves a few codes, not many

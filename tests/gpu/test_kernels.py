@@ -593,9 +593,10 @@ def test_compiled_prologue_by_the_compiler_launches_only_fq_gemms(rng):
     scaling, compiled with CUDA graphs, runs no fq prologue kernel and one fq GEMM. Its outputs, on
     a bf16 input the graph takes as it is, stay within one bf16 rounding of the eager kernel path
     (codes equal, delta within two ulps: test_reference_prologue_through_inductor_...). Behind the
-    norm they do not: run on an H200 (2026-12-25, 64c3fe4), 47% of the outputs moved by more than
-    that, because Inductor fuses the norm into the prologue and skips the bf16 rounding of the
-    norm's output that eager and the kernel path quantize (tools/device/compiled_prologue_probe.py)."""
+    norm the eager path is no reference: run so on an H200 (2026-12-25, 64c3fe4), 47% of the
+    outputs moved by more than that, because the compiled norm is not the eager norm (on the CPU
+    it differs at 26% of its bf16 outputs) and the norm fused with the prologue is not the norm
+    compiled alone (tools/device/compiled_prologue_probe.py, docs/kernels.md)."""
     from fq.qlinear import QuantLinear, SitePrologue, fuse_site_gemms, set_prologue_impl
     from fq.transforms import BlockHadamard, Transform
     d = 1024

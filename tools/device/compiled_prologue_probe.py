@@ -11,9 +11,15 @@ Each variant runs in a fresh process (Triton reads its fusion default from the e
   casts        torch._inductor.config.emulate_precision_casts (bf16 roundings kept where eager
                has them), plus q_tensor and no_fma
 Cases: the prologue alone on bf16 x (fold-before 1/s, beta 64, and beta 0), and an RMSNorm whose
-bf16 output feeds the prologue (the compiler may fuse across that rounding). Per case: tokens whose
-delta equals the kernel's, codes that equal the kernel's. Prints a table, writes
-compiled-prologue-probe.json into --out.
+bf16 output feeds the prologue, compiled as one function (the compiler fuses the two), against
+fq::prologue on the norm compiled alone (what the kernel path quantizes in a compiled graph; its
+share of bf16 outputs equal to the eager norm's, and the codes fq::prologue gives on the two
+norms, are reported too). Per case: tokens whose delta
+equals the kernel's, codes that equal the kernel's. Prints a table, writes
+compiled-prologue-probe.json into --out. On the workstation's CPU (2026-12-25): the prologue alone
+bit for bit; the fused norm case 99.82% of the codes and 1 of 256 deltas equal, and the compiled norm
+equal to the eager one at 74% of its outputs (99.73% of the codes), with or without
+emulate_precision_casts (results/bench/compiled-prologue-probe-cpu-2026-12-25.json).
 """
 from __future__ import annotations
 
@@ -30,15 +36,30 @@ VARIANTS = {"default": {}, "no_fma": {"TRITON_DEFAULT_FP_FUSION": "0"},
 
 
 def child() -> dict:
+    """One variant's rows (its settings from the environment). ``FQ_PROBE_DEVICE=cpu``: on the CPU
+    with fq's stand-in kernels and Inductor's C++ backend (tests/test_device_scripts.py)."""
+    import contextlib
+
+    import torch
+    if os.environ.get("FQ_PROBE_CASTS") == "1":
+        torch._inductor.config.emulate_precision_casts = True
+    dev = torch.device(os.environ.get("FQ_PROBE_DEVICE", "cuda"))
+    if dev.type == "cpu":
+        from fq.bench._standins import stand_in_kernels
+        kernel_ops = stand_in_kernels()
+    else:
+        kernel_ops = contextlib.nullcontext()
+    with kernel_ops:
+        return _rows(dev, q_tensor=os.environ.get("FQ_PROBE_Q_TENSOR") == "1")
+
+
+def _rows(dev, q_tensor: bool) -> dict:
+    """The cases' counts against fq::prologue on ``dev``."""
     import torch
 
     from fq import kernels
     from fq.hadamard import block_fwht
     from fq.quant import qmax, site_prologue
-    if os.environ.get("FQ_PROBE_CASTS") == "1":
-        torch._inductor.config.emulate_precision_casts = True
-    q_tensor = os.environ.get("FQ_PROBE_Q_TENSOR") == "1"
-    dev = torch.device("cuda")
     g = torch.Generator().manual_seed(0)
 
     def prologue(x, inv, q, beta):
@@ -69,11 +90,17 @@ def child() -> dict:
     def normed(t):
         return (t.float() * torch.rsqrt(t.float().pow(2).mean(-1, keepdim=True) + 1e-6)).to(t.dtype) * gain
 
+    # the kernel path of a compiled graph quantizes the norm as Inductor computes it (its own
+    # reduction order): the reference here is fq::prologue on the norm compiled alone
+    h = torch.compile(normed, fullgraph=True)(x)
     f = torch.compile(lambda t, s, qq: prologue(normed(t), s, qq, 64), fullgraph=True)
     codes, delta = f(x, inv, q)
-    kc, kd = kernels.prologue(normed(x), inv, 64, 4, 1.0)
+    kc, kd = kernels.prologue(h, inv, 64, 4, 1.0)
     rows["norm then prologue"] = {"delta_equal": int((delta == kd).sum()), "tokens": delta.numel(),
-                                  "codes_equal": float((codes == kc).float().mean())}
+                                  "codes_equal": float((codes == kc).float().mean()),
+                                  "compiled_norm_equal_to_eager": float((h == normed(x)).float().mean()),
+                                  "codes_equal_eager_norm_vs_compiled": float(
+                                      (kernels.prologue(normed(x), inv, 64, 4, 1.0)[0] == kc).float().mean())}
     return rows
 
 
@@ -91,13 +118,14 @@ def main() -> int:
                            text=True, timeout=240)
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("{")]
         result[name] = json.loads(lines[-1]) if p.returncode == 0 and lines else {"error": p.stderr[-600:]}
-    print(f"{'variant':10} {'case':22} {'delta = kernel':>15} {'codes = kernel':>15}")
+    print(f"{'variant':10} {'case':22} {'delta = kernel':>15} {'codes = kernel':>15}  (compiled norm = eager)")
     for name, rows in result.items():
         if "error" in rows:
             print(f"{name:10} failed: {rows['error']}")
             continue
         for case, r in rows.items():
-            print(f"{name:10} {case:22} {r['delta_equal']:>9} / {r['tokens']:<4} {100 * r['codes_equal']:>14.4f}%")
+            extra = f"  {100 * r['compiled_norm_equal_to_eager']:.2f}%" if "compiled_norm_equal_to_eager" in r else ""
+            print(f"{name:10} {case:22} {r['delta_equal']:>9} / {r['tokens']:<4} {100 * r['codes_equal']:>14.4f}%{extra}")
     Path(args.out, "compiled-prologue-probe.json").write_text(json.dumps(result, indent=1) + "\n")
     return 0
 
