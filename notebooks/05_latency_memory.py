@@ -34,6 +34,7 @@ STORAGE_PRESETS = ["fq_w8a8", "fq_w4a4", "fq_w4a4_od8"]
 BENCH_GLOB = "results/bench/policy-*.json"
 KERNEL_BENCH_GLOB = "results/bench/kernels-*.json"
 OVERHEAD_GLOB = "results/bench/overhead-*-cpu-*.json"   # python -m fq.bench overhead (CPU, full depth, all guards)
+GRAPH_LAUNCH_GLOB = "results/bench/graph-launch-*.json"  # python -m fq.bench graph_launch (GPU)
 OVERHEAD_LABEL = {"compiled_bf16": "compiled BF16", "fq_w8a8": "FQ W8A8", "fq_w4a4": "FQ W4A4"}  # torch.compile, not TRT
 KERNEL_M = 16                   # token count shown for the GEMM-level speedups (batch-1 action expert scale)
 ARM_LABEL = {"eager_bf16": "BF16 PyTorch", "compiled_bf16": "TRT BF16", "fq_w8a8": "FQ W8A8", "fq_w4a4": "FQ W4A4",
@@ -360,6 +361,7 @@ newest_overhead = {}  # the newest full-depth, all-guards run per policy, with t
 for f in sorted(Path(f) for f in glob.glob(str(root / OVERHEAD_GLOB))):
     doc = json.loads(f.read_text())
     if doc.get("depth", "full") == "full" and doc.get("guards") == "all" and doc.get("forwards", "engine") == "engine" and \
+            doc.get("scope", "components") == "components" and not doc.get("skip_guard_eval") and \
             doc.get("date", "") >= newest_overhead.get(doc["policy"], {}).get("date", ""):
         newest_overhead[doc["policy"]] = doc
 orows = []
@@ -382,6 +384,36 @@ if orows:
     display(odf.pivot_table(index=["policy", "target"], columns="method", values="ms per call", sort=False))
 else:
     print("not run here: no results/bench/overhead-*.json (`python -m fq.bench overhead --policy pi05`)")
+
+# %% [markdown]
+# ## What one CUDA-graph launch costs
+# From `python -m fq.bench graph_launch` (GPU tier): graphs of N dependent launches of one kernel
+# kind, the CPU time of one `replay()` and how long the GPU waited for it. A compiled call is one
+# such replay of about 4 200 kernels; these bars say how much of its host time the launch itself
+# can explain (docs/latency.md, session 33).
+
+# %%
+newest_launch = {}  # the newest run per device
+for f in sorted(Path(f) for f in glob.glob(str(root / GRAPH_LAUNCH_GLOB))):
+    doc = json.loads(f.read_text())
+    if doc.get("date", "") >= newest_launch.get(doc["device"], {}).get("date", ""):
+        newest_launch[doc["device"]] = doc
+lrows = [{"device": dev, "kind": r["kind"], "nodes": f"{r['nodes']} launches", "CPU us per replay": r["host_us"],
+          "GPU wait ms": r["lag_ms"]}
+         for dev, doc in newest_launch.items() for r in doc["rows"]]
+if lrows:
+    import altair as alt
+    ldf = pd.DataFrame(lrows)
+    lchart = alt.vconcat(*(figures.grouped_bars(ldf[ldf.device == dev], x="kind", y="CPU us per replay", color="nodes",
+                                                fmt=".0f", width=620, height=170, title=dev,
+                                                x_title="kernel kind in the graph")
+                           for dev in dict.fromkeys(ldf.device))).properties(
+        title="CPU time of one CUDA-graph replay, by the kernels it holds (fq.bench graph_launch)")
+    figures.save(lchart, "fig_graph_launch", png=PNG_PREVIEW)
+    display(ldf.pivot_table(index=["device", "kind"], columns="nodes", values=["CPU us per replay", "GPU wait ms"],
+                            sort=False).round(3))
+else:
+    print("not run here: no results/bench/graph-launch-*.json (`python -m fq.bench graph_launch` on a GPU)")
 
 # %% [markdown]
 # ## Outputs
