@@ -855,7 +855,7 @@ def test_stack_float_gives_the_float_arms_the_fq_arms_layout_of_the_modulation(t
     assert written.name.startswith("policy-pi05-tiny-stacked_float-") and written.name.endswith(f"-{res['date']}.json")
 
 
-def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch):
+def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch, tmp_path):
     """replay_probe: CPU time before, inside and after the replays, and the stream's time before
     and inside them, from stand-in events whose clock the fake work advances (eager work of 2 ms
     on the GPU before the replay, 7 ms in it); a call that replays nothing is refused."""
@@ -867,6 +867,9 @@ def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch):
             _spin(0.5)
             clock["gpu"] += 7.0
 
+        def debug_dump(self, path):
+            Path(path).write_text(SAMPLE_DOT)
+
     graph, own_replay = Graph(), Graph.replay
 
     def fn():
@@ -876,8 +879,13 @@ def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch):
         _spin(0.3)
 
     monkeypatch.setattr(torch.cuda, "CUDAGraph", Graph)
-    r = bp.replay_probe(fn, calls=3, device=torch.device("cuda"))
+    r = bp.replay_probe(fn, calls=3, device=torch.device("cuda"), dump_dir=tmp_path, tag="pi05-compiled_bf16")
     assert r["replays"] == 1 and r["calls"] == 3
+    # the one replayed graph, dumped once (gzip) and counted
+    assert r["graphs"] == [{"file": "graph-pi05-compiled_bf16-0.dot.gz", "nodes": {"KERNEL": 2, "MEMSET": 1},
+                            "edges": 2, "programmatic_edges": 1}]
+    import gzip
+    assert gzip.open(tmp_path / "graph-pi05-compiled_bf16-0.dot.gz", "rt").read() == SAMPLE_DOT
     assert r["pre_replay_cpu_ms"] >= 1.0 and r["replay_cpu_ms"] >= 0.5 and r["post_replay_cpu_ms"] >= 0.3
     assert r["pre_replay_cpu_ms"] < 50 and r["replay_cpu_ms"] < 50
     assert r["gpu_before_replay_ms"] == pytest.approx(2.0) and r["replay_gpu_ms"] == pytest.approx(7.0)
@@ -891,3 +899,56 @@ def test_replay_probe_splits_a_call_at_its_graph_replays(monkeypatch):
     lines = component_table({"arms": {"compiled_bf16": {"replays": r, "components": {}}, "eager_bf16": {"components": {}}}})
     row = next(line for line in lines if line.startswith("replays: GPU in graphs ms")).split()
     assert row[-2:] == ["7.00", "-"], lines
+    assert "compiled_bf16: graph graph-pi05-compiled_bf16-0.dot.gz: KERNEL 2, MEMSET 1; 2 edges (1 programmatic)" in lines
+
+
+#: the shape of a cudaGraphDebugDotPrint dump: one line per node with its type in the label, one per edge
+SAMPLE_DOT = """digraph dot {
+subgraph cluster_1 {
+label="graph_0" graph[style="dashed"];
+"graph_0_node_0"[style="solid" shape="rectangle" label="0
+KERNEL
+ID: 1
+void at::native::vectorized_elementwise_kernel"];
+"graph_0_node_1"[style="solid" shape="rectangle" label="1
+MEMSET
+ID: 2"];
+"graph_0_node_2"[style="solid" shape="rectangle" label="2
+KERNEL
+fqk::gemm_kernel"];
+"graph_0_node_0" -> "graph_0_node_1" [style="solid" label=""];
+"graph_0_node_1" -> "graph_0_node_2" [style="dashed" label="programmatic"];
+}
+}
+"""
+
+
+def test_graph_node_counts_read_types_from_labels_on_one_line_too():
+    """graph_node_counts: a node's type is the first node-type word of its label (a kernel whose
+    name holds a type word is still a KERNEL), on one line or over several."""
+    from fq.bench.policy import graph_node_counts
+    one_line = ('"n0"[label="{KERNEL | {ID | 0} | memset_KERNEL_HOST}"];\n"n1"[label="{MEMCPY | {ID | 1}}"];\n'
+                '"n0" -> "n1";\n')
+    assert graph_node_counts(one_line) == {"nodes": {"KERNEL": 1, "MEMCPY": 1}, "edges": 1, "programmatic_edges": 0}
+    assert graph_node_counts(SAMPLE_DOT)["nodes"] == {"KERNEL": 2, "MEMSET": 1}
+
+
+def test_graphs_kept_for_dumps_enables_debug_mode_before_each_capture(monkeypatch):
+    """Inside graphs_kept_for_dumps every capture_begin first turns on the graph's debug mode
+    (so debug_dump works after the capture); outside, capture_begin is the original again."""
+    import fq.bench.policy as bp
+    calls = []
+
+    class Graph:
+        def enable_debug_mode(self):
+            calls.append("debug")
+
+        def capture_begin(self, pool=None, capture_error_mode="global"):
+            calls.append(("begin", capture_error_mode))
+
+    monkeypatch.setattr(torch.cuda, "CUDAGraph", Graph)
+    own = Graph.capture_begin
+    with bp.graphs_kept_for_dumps():
+        Graph().capture_begin(capture_error_mode="thread_local")
+    assert calls == ["debug", ("begin", "thread_local")]
+    assert Graph.capture_begin is own

@@ -29,6 +29,7 @@ import datetime as _dt
 import json
 import os
 import platform
+import re
 import statistics
 import time
 from dataclasses import replace
@@ -548,8 +549,8 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
 @contextlib.contextmanager
 def _watched_replays(device: torch.device):
     """Wrap ``torch.cuda.CUDAGraph.replay`` (what CUDA-graph trees call): yields a list that gets
-    one ``(cpu_before, cpu_after, event_before, event_after)`` per replay (perf_counter seconds,
-    CUDA events recorded on the current stream around the launch)."""
+    one ``(cpu_before, cpu_after, event_before, event_after, graph)`` per replay (perf_counter
+    seconds, CUDA events recorded on the current stream around the launch)."""
     seen, original = [], torch.cuda.CUDAGraph.replay
 
     def replay(graph, *args, **kwargs):
@@ -559,7 +560,7 @@ def _watched_replays(device: torch.device):
         out = original(graph, *args, **kwargs)
         t1 = time.perf_counter()
         b.record()
-        seen.append((t0, t1, a, b))
+        seen.append((t0, t1, a, b, graph))
         return out
 
     torch.cuda.CUDAGraph.replay = replay
@@ -569,7 +570,67 @@ def _watched_replays(device: torch.device):
         torch.cuda.CUDAGraph.replay = original
 
 
-def replay_probe(fn, calls: int, device: torch.device) -> dict:
+#: the node types cudaGraphDebugDotPrint names (cudaGraphNodeType, without its prefix)
+GRAPH_NODE_TYPES = ("KERNEL", "MEMCPY", "MEMSET", "HOST", "GRAPH", "EMPTY", "WAIT_EVENT", "EVENT_RECORD",
+                    "EXT_SEMAS_SIGNAL", "EXT_SEMAS_WAIT", "MEM_ALLOC", "MEM_FREE", "BATCH_MEM_OP", "CONDITIONAL")
+_NODE_TYPE_RE = re.compile(r"\b(" + "|".join(GRAPH_NODE_TYPES) + r")\b")
+_DOT_STATEMENT_RE = re.compile(r'("[^"]*"(?:\s*->\s*"[^"]*")?)\s*\[(.*?)\]\s*;', re.DOTALL)
+
+
+def graph_node_counts(dot: str) -> dict:
+    """What a CUDA graph's DOT dump (``torch.cuda.CUDAGraph.debug_dump``) holds: nodes per type
+    (the first node-type word of each node's label, which may span lines), edges, and edges whose
+    attributes name a programmatic (PDL) dependency."""
+    nodes: dict[str, int] = {}
+    edges, programmatic = len(re.findall(r'"[^"]*"\s*->\s*"[^"]*"', dot)), 0
+    for m in _DOT_STATEMENT_RE.finditer(dot):
+        head, attrs = m.group(1), m.group(2)
+        if "->" in head:
+            programmatic += "programmatic" in attrs.lower()
+            continue
+        label = re.search(r'label="([^"]*)"', attrs)
+        kind = _NODE_TYPE_RE.search(label.group(1)) if label else None
+        if kind:
+            nodes[kind.group(1)] = nodes.get(kind.group(1), 0) + 1
+    return {"nodes": nodes, "edges": edges, "programmatic_edges": programmatic}
+
+
+@contextlib.contextmanager
+def graphs_kept_for_dumps():
+    """CUDA graphs captured inside keep their graph for ``debug_dump`` (``enable_debug_mode``
+    before each capture, as CUDA-graph trees capture); the replays are unchanged."""
+    original = torch.cuda.CUDAGraph.capture_begin
+
+    def capture_begin(graph, *args, **kwargs):
+        graph.enable_debug_mode()
+        return original(graph, *args, **kwargs)
+
+    torch.cuda.CUDAGraph.capture_begin = capture_begin
+    try:
+        yield
+    finally:
+        torch.cuda.CUDAGraph.capture_begin = original
+
+
+def dump_replayed_graphs(graphs, out_dir: Path, tag: str) -> list[dict]:
+    """Each graph of ``graphs`` (kept by :func:`graphs_kept_for_dumps`) dumped as
+    ``graph-<tag>-<i>.dot.gz`` in ``out_dir``, with :func:`graph_node_counts` of it."""
+    import tempfile
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i, graph in enumerate(graphs):
+        with tempfile.TemporaryDirectory() as tmp:
+            dot_path = Path(tmp) / "graph.dot"
+            graph.debug_dump(str(dot_path))
+            dot = dot_path.read_text(errors="replace")
+        path = out_dir / f"graph-{tag}-{i}.dot.gz"
+        with gzip.open(path, "wt") as f:
+            f.write(dot)
+        rows.append({"file": path.name, **graph_node_counts(dot)})
+    return rows
+
+
+def replay_probe(fn, calls: int, device: torch.device, dump_dir: Path | None = None, tag: str = "") -> dict:
     """Where a compiled call's time goes around its CUDA-graph replays, from ``calls`` synchronized
     calls (after the timed ones, so their timing is untouched, and before any profiling pass),
     medians over the calls:
@@ -579,7 +640,9 @@ def replay_probe(fn, calls: int, device: torch.device) -> dict:
     start to the first replay's start (``gpu_before_replay_ms``: the GPU waiting for the host, or
     eager work before the graph), inside the replays (``replay_gpu_ms``: their work, plus any wait
     for a launch still being submitted) and the whole call (``call_ms``). A replay whose GPU span
-    far exceeds the kernels' busy time is a graph the GPU runs faster than the CPU launches it."""
+    far exceeds the kernels' busy time is a graph the GPU runs faster than the CPU launches it.
+    ``dump_dir``: the replayed graphs (captured under :func:`graphs_kept_for_dumps`) are dumped
+    there too, with their node counts under ``graphs``."""
     if device.type != "cuda":
         raise ValueError("replay_probe needs a CUDA device: it times CUDA-graph replays")
     rows = []
@@ -596,13 +659,17 @@ def replay_probe(fn, calls: int, device: torch.device) -> dict:
             torch.cuda.synchronize(device)
             if not seen:
                 raise RuntimeError("replay_probe: the call replayed no CUDA graph (not compiled with CUDA graphs?)")
+            replayed = list({id(g): g for *_, g in seen}.values())
             rows.append({"replays": len(seen), "pre_replay_cpu_ms": (seen[0][0] - t) * 1e3,
-                         "replay_cpu_ms": sum(t1 - t0 for t0, t1, _, _ in seen) * 1e3,
+                         "replay_cpu_ms": sum(t1 - t0 for t0, t1, *_ in seen) * 1e3,
                          "post_replay_cpu_ms": (t_end - seen[-1][1]) * 1e3,
                          "gpu_before_replay_ms": s.elapsed_time(seen[0][2]),
-                         "replay_gpu_ms": sum(a.elapsed_time(b) for _, _, a, b in seen),
+                         "replay_gpu_ms": sum(a.elapsed_time(b) for _, _, a, b, _ in seen),
                          "call_ms": s.elapsed_time(e)})
-    return {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"calls": calls}
+    out = {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"calls": calls}
+    if dump_dir is not None:
+        out["graphs"] = dump_replayed_graphs(replayed, dump_dir, tag)
+    return out
 
 
 def profile_arm(rec: dict, model, targets, fn, calls: int, device: torch.device, trace: Path | None = None) -> None:
@@ -641,9 +708,10 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
         compile_mode: str = "reduce-overhead", compile_backend: str = "inductor", profile_calls: int = 5,
         fp32_matmul: str = "high", compile_scope: str = "components", trace_dir: Path | None = None,
         guards: str = "all", engine_forwards: bool = True, compile_cache: Path | None = None,
-        compile_cache_out: Path | None = None, stack_float: bool = False) -> dict:
+        compile_cache_out: Path | None = None, stack_float: bool = False, graph_dump: Path | None = None) -> dict:
     """Every arm on one policy, one after another in this process (:func:`run_arm_processes`
-    runs each in its own); see the module docstring. ``profile_calls`` = 0 skips the
+    runs each in its own); see the module docstring. ``graph_dump``: each compiled arm's replayed
+    CUDA graphs dumped there (:func:`replay_probe`). ``profile_calls`` = 0 skips the
     profiling pass. ``fp32_matmul``: ``torch.set_float32_matmul_precision`` while an arm is
     compiled and timed (not during quantization and the gate); "high" (TF32) is what lerobot's
     own ``compile_model`` sets, and matters for the float32 parts no arm quantizes (pi0.5 keeps
@@ -779,12 +847,15 @@ def run(policy: str, arms: list[str], *, size: str = "full", device: str = "cuda
                 torch.compiler.cudagraph_mark_step_begin()
                 return sample_actions(model, obs, noise)
 
-            rec.update(time_call(observation_to_action, warmup, iterations, dev))
-            if compiled and dev.type == "cuda" and compile_mode == "reduce-overhead":
+            probed = compiled and dev.type == "cuda" and compile_mode == "reduce-overhead"
+            with graphs_kept_for_dumps() if probed and graph_dump is not None else contextlib.nullcontext():
+                rec.update(time_call(observation_to_action, warmup, iterations, dev))
+            if probed:
                 # before any profiler runs: once torch.profiler has run in a process, its launches
                 # stay slower (the probe after it read 5 ms more host time per call, 2026-12-25)
                 try:
-                    rec["replays"] = replay_probe(observation_to_action, REPLAY_PROBE_CALLS, dev)
+                    rec["replays"] = replay_probe(observation_to_action, REPLAY_PROBE_CALLS, dev, graph_dump,
+                                                  f"{policy}-{arm}")
                 except Exception as e:  # noqa: BLE001 - the timing stands without it
                     rec["replays_error"] = f"{type(e).__name__}: {e}"[:300]
             if compiled:  # everything the warm-up and timed calls compiled (before any profiling pass)
@@ -1049,6 +1120,11 @@ def component_table(result: dict) -> list[str]:
         for key, label in REPLAY_ROWS:
             lines.append(f"{label:{w}s} " + " ".join(_cell(r["replays"][key]) if "replays" in r else _cell(None)
                                                      for r in arms.values()))
+        for a, r in arms.items():
+            for g in r.get("replays", {}).get("graphs", []):
+                kinds = ", ".join(f"{k} {n}" for k, n in sorted(g["nodes"].items(), key=lambda kv: -kv[1]))
+                lines.append(f"{a}: graph {g['file']}: {kinds}; {g['edges']} edges "
+                             f"({g['programmatic_edges']} programmatic)")
     for a, r in arms.items():
         if "components_error" in r:
             lines.append(f"{a}: profiling failed: {r['components_error'][:200]}")
@@ -1084,6 +1160,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--profile-calls", type=int, default=5,
                    help="calls in the per-component profiling pass after the timed iterations (0: skip)")
     p.add_argument("--out", default=str(REPO / "results" / "bench"))
+    p.add_argument("--graph-dump", default="",
+                   help="dump each compiled arm's replayed CUDA graphs here (graph-<policy>-<arm>-<i>.dot.gz) and "
+                        "count their nodes by type into the record")
     p.add_argument("--trace-dir", default="", help="write each arm's profiled call as a Chrome trace (gzip) here")
     p.add_argument("--compile-cache", default="",
                    help="folder of portable compile caches, one per compiled arm (compile-<policy>-<arm>-<device>.bin; "
@@ -1129,5 +1208,6 @@ def main(argv=None) -> int:
         fp32_matmul=a.fp32_matmul, compile_scope=a.compile_scope, guards=a.guards,
         engine_forwards=not a.stock_forwards, profile_calls=a.profile_calls, trace_dir=Path(a.trace_dir) if a.trace_dir else None,
         compile_cache=Path(a.compile_cache) if a.compile_cache else None,
-        compile_cache_out=Path(a.compile_cache_out) if a.compile_cache_out else None, stack_float=a.stack_float)
+        compile_cache_out=Path(a.compile_cache_out) if a.compile_cache_out else None, stack_float=a.stack_float,
+        graph_dump=Path(a.graph_dump) if a.graph_dump else None)
     return 0
