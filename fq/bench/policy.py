@@ -547,7 +547,7 @@ def quantized_gemm_shapes(model, run) -> list[dict]:
 
 
 @contextlib.contextmanager
-def _watched_replays(device: torch.device):
+def _watched_replays():
     """Wrap ``torch.cuda.CUDAGraph.replay`` (what CUDA-graph trees call): yields a list that gets
     one ``(cpu_before, cpu_after, event_before, event_after, graph)`` per replay (perf_counter
     seconds, CUDA events recorded on the current stream around the launch)."""
@@ -646,7 +646,7 @@ def replay_probe(fn, calls: int, device: torch.device, dump_dir: Path | None = N
     if device.type != "cuda":
         raise ValueError("replay_probe needs a CUDA device: it times CUDA-graph replays")
     rows = []
-    with _watched_replays(device) as seen:
+    with _watched_replays() as seen:
         for _ in range(calls):
             seen.clear()
             torch.cuda.synchronize(device)
@@ -659,7 +659,6 @@ def replay_probe(fn, calls: int, device: torch.device, dump_dir: Path | None = N
             torch.cuda.synchronize(device)
             if not seen:
                 raise RuntimeError("replay_probe: the call replayed no CUDA graph (not compiled with CUDA graphs?)")
-            replayed = list({id(g): g for *_, g in seen}.values())
             rows.append({"replays": len(seen), "pre_replay_cpu_ms": (seen[0][0] - t) * 1e3,
                          "replay_cpu_ms": sum(t1 - t0 for t0, t1, *_ in seen) * 1e3,
                          "post_replay_cpu_ms": (t_end - seen[-1][1]) * 1e3,
@@ -667,8 +666,8 @@ def replay_probe(fn, calls: int, device: torch.device, dump_dir: Path | None = N
                          "replay_gpu_ms": sum(a.elapsed_time(b) for _, _, a, b, _ in seen),
                          "call_ms": s.elapsed_time(e)})
     out = {k: statistics.median(r[k] for r in rows) for k in rows[0]} | {"calls": calls}
-    if dump_dir is not None:
-        out["graphs"] = dump_replayed_graphs(replayed, dump_dir, tag)
+    if dump_dir is not None:  # the graphs the last call replayed, each once
+        out["graphs"] = dump_replayed_graphs(list({id(g): g for *_, g in seen}.values()), dump_dir, tag)
     return out
 
 
